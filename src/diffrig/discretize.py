@@ -1,0 +1,235 @@
+"""Discretization stage: depth field, medial samples, packed spheres and the sphere graph.
+
+Pinocchio (Baran & Popović 2007, §3.1) builds an adaptive octree of the exact signed distance with a
+ray-parity inside test; that is 60-75 % of its run time and fails on open or multi-part meshes. Here:
+
+- inside/outside from the *generalised winding number* (Jacobson et al. 2013, "Robust inside-outside
+  segmentation using generalized winding numbers"; fast approximation of Barill et al. 2018), evaluated
+  on a regular grid with libigl: robust to holes, seams and several components;
+- exact unsigned distance (closest point on the triangles, libigl AABB tree) only at inside grid
+  points and a narrow band around them; far outside a Euclidean distance transform suffices;
+- medial samples: inside grid points whose closest-point directions disagree with a neighbour's by
+  more than 90° (Pinocchio's code criterion, dot ≤ 0), i.e. a discrete shrinking-ball test;
+- spheres packed greedily largest first, a graph between overlapping / Gabriel-adjacent spheres
+  whose joining segment stays inside, and all-pairs shortest paths (Dijkstra).
+
+`depth` is positive inside and negative outside, in normalised units (largest extent 0.9).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Regular grid sampling of the depth field: depth[i, j, k] at origin + h * (i, j, k)."""
+
+    origin: np.ndarray
+    spacing: float
+    depth: np.ndarray  # (nx, ny, nz) float32, > 0 inside
+
+    def depth_at(self, points) -> np.ndarray:
+        """Trilinearly interpolated depth at points (..., 3); clamped to the grid."""
+        p = (np.asarray(points, float) - self.origin) / self.spacing
+        shape = np.array(self.depth.shape)
+        p = np.clip(p, 0, shape - 1.000001)
+        i = np.floor(p).astype(int)
+        t = p - i
+        d = self.depth
+        out = 0.0
+        for dx in (0, 1):
+            wx = t[..., 0] if dx else 1 - t[..., 0]
+            for dy in (0, 1):
+                wy = t[..., 1] if dy else 1 - t[..., 1]
+                for dz in (0, 1):
+                    wz = t[..., 2] if dz else 1 - t[..., 2]
+                    out = out + wx * wy * wz * d[i[..., 0] + dx, i[..., 1] + dy, i[..., 2] + dz]
+        return out
+
+
+@dataclass(frozen=True)
+class Discretization:
+    """The discrete view of a mesh's interior (all in the normalised frame).
+
+    grid: depth field; medial: (k, 3) medial samples with medial_depth (k,);
+    centers (s, 3) / radii (s,): packed spheres, largest first; edges (e, 2): sphere graph;
+    dist (s, s): graph shortest-path lengths; pred (s, s): predecessors for path recovery;
+    extremity (s,): spheres allowed to hold leaf joints; lowest: lowest sphere height (y).
+    """
+
+    grid: Grid
+    medial: np.ndarray
+    medial_depth: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    edges: np.ndarray
+    dist: np.ndarray
+    pred: np.ndarray
+    extremity: np.ndarray
+    root_sphere: int
+
+    def path(self, i: int, j: int) -> list[int]:
+        """Sphere indices along the shortest graph path from i to j (inclusive)."""
+        out = [j]
+        while out[-1] != i:
+            p = self.pred[i, out[-1]]
+            if p < 0:
+                return []
+            out.append(int(p))
+        return out[::-1]
+
+
+def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, margin: int = 3):
+    """Depth field on a regular grid spanning the mesh box; also closest-point directions inside.
+
+    Returns (grid, inside mask, unit directions from the closest surface point, (n,3) per grid point
+    (zero where not computed)).
+    """
+    import igl
+    import scipy.ndimage as ndi
+
+    lo, hi = vertices.min(0), vertices.max(0)
+    h = float((hi - lo).max()) / resolution
+    shape = np.ceil((hi - lo) / h).astype(int) + 1 + 2 * margin
+    origin = lo - margin * h
+    axes = [origin[k] + h * np.arange(shape[k]) for k in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    w = igl.fast_winding_number(v, f, pts)
+    inside = (w > 0.5).reshape(shape)
+    band = ndi.binary_dilation(inside, iterations=2)
+    exact = band.ravel()
+    d2, _, closest = igl.point_mesh_squared_distance(pts[exact], v, f)
+    dist = np.sqrt(np.maximum(d2, 0))
+    far = ndi.distance_transform_edt(~inside) * h  # coarse outside distance
+    depth = -far.ravel().astype(np.float32)
+    sign = np.where(inside.ravel()[exact], 1.0, -1.0)
+    depth[exact] = (sign * dist).astype(np.float32)
+    dirs = np.zeros_like(pts)
+    dv = pts[exact] - closest
+    dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
+    return Grid(origin, h, depth.reshape(shape)), inside, dirs.reshape(*shape, 3)
+
+
+def medial_samples(grid: Grid, inside: np.ndarray, dirs: np.ndarray, min_depth: float | None = None):
+    """Inside grid points whose closest-point direction disagrees (dot ≤ 0) with a 6-neighbour's."""
+    h = grid.spacing
+    min_depth = 1.0 * h if min_depth is None else min_depth
+    d = grid.depth
+    medial = np.zeros(inside.shape, bool)
+    core = inside & (d > min_depth)
+    for axis in range(3):
+        for s in (1, -1):
+            nb_dirs = np.roll(dirs, s, axis=axis)
+            nb_in = np.roll(inside, s, axis=axis)
+            dot = (dirs * nb_dirs).sum(-1)
+            medial |= core & nb_in & (dot <= 0.0)
+    idx = np.argwhere(medial)
+    pts = grid.origin + h * idx
+    return pts, d[medial].astype(np.float64)
+
+
+def pack_spheres(points: np.ndarray, radii: np.ndarray, max_spheres: int = 1000):
+    """Greedy packing: largest first, a sample becomes a sphere if no accepted sphere contains it."""
+    from scipy.spatial import cKDTree
+
+    order = np.argsort(-radii, kind="stable")
+    pts, rad = points[order], radii[order]
+    tree = cKDTree(pts)
+    covered = np.zeros(len(pts), bool)
+    keep = []
+    for i in range(len(pts)):
+        if covered[i]:
+            continue
+        keep.append(i)
+        covered[tree.query_ball_point(pts[i], rad[i])] = True
+        if len(keep) >= max_spheres:
+            break
+    keep = np.array(keep, int)
+    return pts[keep], rad[keep]
+
+
+def sphere_graph(centers: np.ndarray, radii: np.ndarray, grid: Grid, n_samples: int = 21):
+    """Edges between spheres that overlap or are Gabriel neighbours, if the segment stays inside.
+
+    A segment is inside if every sample along it is deeper than half the smaller radius (Pinocchio's
+    test for Gabriel edges; applied here to overlapping spheres too, so that touching legs or an arm
+    resting on the hip are not joined through the air between them).
+    """
+    from scipy.spatial import Delaunay, cKDTree
+
+    n = len(centers)
+    pairs = set()
+    tree = cKDTree(centers)
+    for i, j in tree.query_pairs(2 * radii.max()):
+        if np.linalg.norm(centers[i] - centers[j]) < radii[i] + radii[j]:
+            pairs.add((min(i, j), max(i, j)))
+    if n >= 5:
+        try:
+            tri = Delaunay(centers)
+            s = tri.simplices
+            e = np.concatenate([s[:, [a, b]] for a in range(4) for b in range(a + 1, 4)])
+            e = np.unique(np.sort(e, axis=1), axis=0)
+            mid = 0.5 * (centers[e[:, 0]] + centers[e[:, 1]])
+            half = 0.5 * np.linalg.norm(centers[e[:, 0]] - centers[e[:, 1]], axis=1)
+            nearest, _ = tree.query(mid, k=3)
+            # Gabriel: no other centre strictly inside the diametral ball
+            gab = nearest[:, 2] >= half * (1 - 1e-9)
+            pairs.update(map(tuple, e[gab]))
+        except Exception:  # degenerate (flat) point sets have no 3D Delaunay
+            pass
+    if not pairs:
+        return np.zeros((0, 2), int)
+    e = np.array(sorted(pairs), int)
+    t = np.linspace(0, 1, n_samples)[None, :, None]
+    seg = centers[e[:, 0], None] * (1 - t) + centers[e[:, 1], None] * t
+    depth = grid.depth_at(seg)
+    ok = (depth >= 0.5 * np.minimum(radii[e[:, 0]], radii[e[:, 1]])[:, None]).all(axis=1)
+    return e[ok]
+
+
+def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128,
+               max_spheres: int = 1000) -> Discretization:
+    """Mesh (normalised frame) → depth grid, medial samples, spheres, graph and shortest paths."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components, shortest_path
+
+    grid, inside, dirs = depth_grid(vertices, faces, resolution)
+    if inside.sum() < 8:
+        raise ValueError("mesh encloses no volume (it is open or flat)")
+    medial, mdepth = medial_samples(grid, inside, dirs)
+    if len(medial) < 10:
+        raise ValueError("mesh interior is too thin to find a medial surface")
+    centers, radii = pack_spheres(medial, mdepth, max_spheres)
+    edges = sphere_graph(centers, radii, grid)
+    n = len(centers)
+    w = np.linalg.norm(centers[edges[:, 0]] - centers[edges[:, 1]], axis=1)
+    a = sp.coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    # keep only the component of the largest sphere (the torso); others are eyes, props, noise
+    _, label = connected_components(a, directed=False)
+    main = label == label[0]
+    if main.sum() < n:
+        keep = np.flatnonzero(main)
+        remap = -np.ones(n, int)
+        remap[keep] = np.arange(len(keep))
+        centers, radii = centers[keep], radii[keep]
+        em = main[edges[:, 0]] & main[edges[:, 1]]
+        edges = remap[edges[em]]
+        w = w[em]
+        n = len(keep)
+        a = sp.coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    dist, pred = shortest_path(a, method="D", directed=False, return_predecessors=True)
+    # extremities: local maxima of geodesic distance from the largest sphere (the torso)
+    g = dist[0]
+    adj = [[] for _ in range(n)]
+    for i, j in edges:
+        adj[i].append(j)
+        adj[j].append(i)
+    extremity = np.array([all(g[i] >= g[j] for j in adj[i]) and len(adj[i]) > 0 for i in range(n)])
+    return Discretization(grid=grid, medial=medial, medial_depth=mdepth, centers=centers, radii=radii,
+                          edges=edges, dist=dist.astype(np.float64), pred=pred.astype(np.int64),
+                          extremity=extremity, root_sphere=0)

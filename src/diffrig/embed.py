@@ -1,0 +1,359 @@
+"""Discrete embedding stage: Pinocchio's penalty-guided A* over sphere centres (numpy).
+
+Baran & Popović 2007, §3.2-3.3, and the companion report "Penalty Functions for Automatic Rigging and
+Animation of 3D Characters": the reduced skeleton's joints are placed on sphere centres of the
+discretization so that a weighted sum of 9 penalty terms is minimal. The search is A* over partial
+embeddings (joints placed in the reduced order), keyed by a lower bound: the accumulated penalty plus,
+for every unplaced joint whose parent is placed, its cheapest candidate's parent-only terms.
+
+Changes against Pinocchio, each aimed at one of its known failures:
+- the sphere graph only joins spheres whose segment stays inside (discretize.sphere_graph), so two legs
+  that touch, or a dress between them, do not merge the legs' paths ("legs cross");
+- leaf joints must lie on extremity spheres *and* the sibling-orientation term uses the template's
+  left/right sides, so a ponytail or hair strand hanging to one side cannot take an arm's place;
+- a leaf is placed at the far end of its extremity (the surface tip), not at the sphere centre.
+
+All penalties are computed for all candidates of a joint at once (vectorised over spheres).
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .discretize import Discretization
+from .skeleton import Reduced, Skeleton, reduce
+
+# Pinocchio's learned weights, in its code order (../shared/PINOCCHIO.md)
+WEIGHTS = {
+    "short_bones": 0.027,
+    "orientation": 0.023,
+    "symmetry": 0.007,
+    "sharing": 0.046,
+    "feet": 0.014,
+    "zero_length": 0.012,
+    "bone_orientation": 0.072,
+    "leaf_extremity": 0.005,
+    "disjoint": 0.033,
+}
+REJECT = np.inf
+TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
+
+
+@dataclass(frozen=True)
+class Embedding:
+    """Result of the discrete search: a sphere per reduced joint, full joint positions, penalty."""
+
+    spheres: tuple[int, ...]
+    positions: np.ndarray  # (n_joints, 3), normalised frame
+    penalty: float
+    expanded: int
+    threshold: float
+    terms: dict = field(default_factory=dict)
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, 1e-12)
+
+
+class _Problem:
+    """Precomputed, cached quantities for one (discretization, skeleton) pair."""
+
+    def __init__(self, disc: Discretization, sk: Skeleton, red: Reduced):
+        self.d, self.sk, self.red = disc, sk, red
+        c, r = disc.centers, disc.radii
+        self.n = len(c)
+        height = np.ptp(disc.centers[:, 1]) + r.max()  # ≈ figure height; refined below
+        tpl = sk.positions - sk.positions[0]
+        t_height = max(np.ptp(sk.positions[:, 1]), 1e-9)
+        self.tpl = tpl * (TEMPLATE_HEIGHT_FRACTION * height / t_height)
+        self.lowest = float((c[:, 1] - r).min())
+        fat = set(sk.fat)
+        kids = sk.children
+        self.cands = []
+        for k, j in enumerate(red.joints):
+            if j in fat:
+                cand = np.arange(min(50, self.n))
+            elif not kids[j]:
+                cand = np.flatnonzero(disc.extremity)
+            else:
+                cand = np.arange(self.n)
+            self.cands.append(cand)
+        self.feet = {red.joints.index(f) for f in sk.feet if f in red.joints}
+        mirror = sk.mirror_of()
+        self.red_mirror = {}
+        for k, j in enumerate(red.joints):
+            if mirror[j] != j and mirror[j] in red.joints:
+                self.red_mirror[k] = red.joints.index(mirror[j])
+        # reduced-tree ancestry for disjointness
+        self.red_parent = red.parents
+        self.ancestors = []
+        for k in range(len(red.joints)):
+            a, p = [k], red.parents[k]
+            while p >= 0:
+                a.append(p)
+                p = red.parents[p]
+            self.ancestors.append(a)
+        self.adj = [[] for _ in range(self.n)]
+        for i, j in disc.edges:
+            self.adj[i].append(j)
+            self.adj[j].append(i)
+        self._pair_cache: dict = {}
+        self._path_cache: dict = {}
+
+    # ------------------------------------------------------------------ paths and sub-bones
+    def path(self, a: int, b: int) -> np.ndarray:
+        key = (a, b)
+        p = self._path_cache.get(key)
+        if p is None:
+            p = np.array(self.d.path(a, b), int)
+            self._path_cache[key] = p
+        return p
+
+    def chain_fractions(self, k: int) -> np.ndarray:
+        """Cumulative template length fractions of the chain's joints (0 … 1)."""
+        chain = self.red.chains[k]
+        seg = np.linalg.norm(np.diff(self.sk.positions[list(chain)], axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        return cum / max(cum[-1], 1e-12)
+
+    def along_path(self, path: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+        """Points at arc-length fractions along the polyline through the path's sphere centres."""
+        pts = self.d.centers[path]
+        if len(pts) == 1:
+            return np.repeat(pts, len(fractions), axis=0)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        s = fractions * cum[-1]
+        return np.stack([np.interp(s, cum, pts[:, a]) for a in range(3)], axis=1)
+
+    # ------------------------------------------------------------------ parent-only terms
+    def pair_terms(self, k: int, sp: int) -> dict:
+        """Weighted terms of placing reduced joint k at each candidate, given only its parent's sphere."""
+        key = (k, sp)
+        hit = self._pair_cache.get(key)
+        if hit is not None:
+            return hit
+        d, cand = self.d, self.cands[k]
+        c, r = d.centers, d.radii
+        p = self.red.parents[k]
+        t_vec = self.tpl[self.red.joints[k]] - self.tpl[self.red.joints[p]]
+        chain = self.red.chains[k]
+        t_len = np.linalg.norm(np.diff(self.tpl[list(chain)], axis=0), axis=1).sum()
+        g = d.dist[sp, cand]
+        reach = np.isfinite(g)
+        out = {}
+        # 1 short bones
+        ratio = t_len / (np.where(reach, g, 1.0) + 0.7 * (r[sp] + r[cand]))
+        sb = np.clip((2 * (ratio - 0.5)) ** 3, 0, 27)
+        sb = np.where(ratio > 2, REJECT, sb)
+        out["short_bones"] = WEIGHTS["short_bones"] * sb
+        # 2 orientation vs parent
+        e = c[cand] - c[sp]
+        dot = _unit(e) @ _unit(t_vec)
+        o = 0.5 * np.maximum(0, (4 * (1 - dot)) ** 2 - 0.1)
+        o = np.where(dot < 0, REJECT, o)
+        o = np.where(np.linalg.norm(e, axis=1) < 1e-12, 0.0, o)
+        out["orientation"] = WEIGHTS["orientation"] * o
+        # 5 feet lowest
+        out["feet"] = (WEIGHTS["feet"] * (c[cand, 1] - r[cand] - self.lowest) / self.scale_h
+                       if k in self.feet else np.zeros(len(cand)))
+        # 6 zero length
+        out["zero_length"] = WEIGHTS["zero_length"] * (cand == sp).astype(float)
+        # 7 bone orientation of the chain's sub-bones, placed along the path
+        fr = self.chain_fractions(k)
+        t_sub = np.diff(self.tpl[list(chain)], axis=0)
+        bo = np.zeros(len(cand))
+        mem = np.full((len(cand), self.n), -1, np.int32)
+        for ci, s in enumerate(cand):
+            if not reach[ci]:
+                continue
+            path = self.path(sp, s)
+            mem[ci, path] = np.arange(len(path))
+            if len(t_sub) > 1 and len(path) > 1:
+                pts = self.along_path(path, fr)
+                sub = np.diff(pts, axis=0)
+                dt = (_unit(sub) * _unit(t_sub)).sum(1)
+                gfac = 1 + np.clip(-dt, 0, 0.5) * 10
+                ln2 = (sub ** 2).sum(1) / self.scale_h ** 2
+                bo[ci] = (ln2 * 50 * ((1 - dt) * gfac) ** 2).sum()
+        out["bone_orientation"] = WEIGHTS["bone_orientation"] * bo
+        # 8 leaf at an extremity: no neighbour continues the leaf's direction
+        le = np.zeros(len(cand))
+        if not self.sk.children[self.red.joints[k]]:
+            for ci, s in enumerate(cand):
+                if not reach[ci] or s == sp:
+                    continue
+                path = self.path(sp, s)
+                inc = _unit(c[s] - c[path[-2]]) if len(path) > 1 else _unit(e[ci])
+                for j in self.adj[s]:
+                    if r[j] >= 0.5 * r[s] and _unit(c[j] - c[s]) @ inc > 0.8:
+                        le[ci] = 1.0
+                        break
+        out["leaf_extremity"] = WEIGHTS["leaf_extremity"] * le
+        unreachable = np.where(reach, 0.0, REJECT)
+        total = sum(out.values()) + unreachable
+        # a single weighted term above 1 rejects the candidate
+        worst = np.max(np.stack(list(out.values())), axis=0)
+        total = np.where(worst > 1, REJECT, total)
+        res = {"total": total, "terms": out, "membership": mem}
+        self._pair_cache[key] = res
+        return res
+
+    @property
+    def scale_h(self) -> float:
+        return 0.9  # penalties were learned in Pinocchio's frame (extent 0.9) — ours is the same
+
+    # ------------------------------------------------------------------ state-dependent terms
+    def state_terms(self, k: int, placed: tuple[int, ...], pt: dict) -> np.ndarray:
+        d, cand = self.d, self.cands[k]
+        c, r = d.centers, d.radii
+        p = self.red.parents[k]
+        sp = placed[p]
+        extra = np.zeros(len(cand))
+        # 2b orientation vs already placed siblings
+        for j in range(len(placed)):
+            if j != k and self.red.parents[j] == p:
+                t_vec = self.tpl[self.red.joints[k]] - self.tpl[self.red.joints[j]]
+                e = c[cand] - c[placed[j]]
+                dot = _unit(e) @ _unit(t_vec)
+                o = 0.5 * np.maximum(0, (2 * (1 - dot)) ** 2 - 0.5)
+                extra += WEIGHTS["orientation"] * np.where(dot < -0.5, REJECT, o)
+        # 3 symmetry with the mirror joint, if placed (and both parents are the same)
+        m = self.red_mirror.get(k)
+        if m is not None and m < len(placed):
+            sm, smp = placed[m], placed[self.red.parents[m]]
+            la, lb = np.linalg.norm(c[cand] - c[sp], axis=1), np.linalg.norm(c[sm] - c[smp])
+            ga = d.dist[sp, cand] - r[sp] - r[cand]
+            gb = d.dist[smp, sm] - r[smp] - r[sm]
+            ra = np.maximum(la, lb) / np.maximum(np.minimum(la, lb), 1e-9)
+            rb = np.maximum(ga, gb) / np.maximum(np.minimum(ga, gb), 1e-9)
+            rb = np.where(np.minimum(ga, gb) <= 0, ra, rb)
+            extra += WEIGHTS["symmetry"] * np.maximum(0, (0.2 * ra + 0.8 * rb) ** 3 - 1.2)
+        # 4 chains sharing spheres with earlier chains (beyond the common parent sphere)
+        mem = pt["membership"]
+        used = set()
+        for j in range(1, len(placed)):
+            used.update(self.path(placed[self.red.parents[j]], placed[j]).tolist())
+        used.discard(sp)
+        if used:
+            used = np.fromiter(used, int)
+            pos = mem[:, used]
+            shared = pos > 0
+            any_shared = shared.any(axis=1)
+            thin = (shared & (r[used][None, :] < 0.02)).any(axis=1)
+            val = np.where(shared, 0.5 / (np.maximum(pos, 0).astype(float) + 1) ** 2, 0).sum(axis=1) + 0.5 * any_shared
+            extra += WEIGHTS["sharing"] * np.where(thin, REJECT, val)
+        # 9 disjointness: tree distance vs graph distance to every placed joint
+        depth = [0.0] * len(placed)
+        for j in range(1, len(placed)):
+            depth[j] = depth[self.red.parents[j]] + d.dist[placed[self.red.parents[j]], placed[j]]
+        dk = depth[p] + d.dist[sp, cand]
+        dis = np.zeros(len(cand))
+        for j in range(len(placed)):
+            if j in self.ancestors[k]:
+                continue
+            lca = next(a for a in self.ancestors[k][1:] if a in self.ancestors[j])
+            tree = dk + depth[j] - 2 * depth[lca]
+            dis += tree > 2 * d.dist[cand, placed[j]] + 1e-9
+        extra += WEIGHTS["disjoint"] * dis
+        return extra
+
+    def lower_bound(self, k: int, sp: int) -> float:
+        t = self.pair_terms(k, sp)["total"]
+        return float(t.min()) if len(t) else REJECT
+
+
+def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expansions: int = 200_000):
+    """Best placement of the reduced skeleton's joints on spheres (A* with Pinocchio's pruning).
+
+    Returns (spheres per reduced joint, penalty, expanded states) or None if every embedding's penalty
+    reaches `threshold`.
+    """
+    red = reduce(sk)
+    prob = _Problem(disc, sk, red)
+    K = len(red.joints)
+    heap: list = []
+    counter = 0
+    for s in prob.cands[0]:
+        heap.append((0.0, 0.0, counter, (int(s),)))
+        counter += 1
+    heapq.heapify(heap)
+    expanded = 0
+    while heap and expanded < max_expansions:
+        bound, cost, _, placed = heapq.heappop(heap)
+        expanded += 1
+        m = len(placed)
+        if m == K:
+            return placed, cost, expanded, prob
+        pt = prob.pair_terms(m, placed[red.parents[m]])
+        total = pt["total"] + prob.state_terms(m, placed, pt)
+        ok = np.flatnonzero(np.isfinite(total) & (cost + total < threshold))
+        for ci in ok:
+            new = placed + (int(prob.cands[m][ci]),)
+            g = cost + float(total[ci])
+            h = 0.0
+            for j in range(m + 1, K):
+                if red.parents[j] <= m:
+                    h += prob.lower_bound(j, new[red.parents[j]])
+            if g + h < threshold:
+                heapq.heappush(heap, (g + h, g, counter, new))
+                counter += 1
+    return None
+
+
+def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None,
+          thresholds=(1.0, 2.0, 5.0, 1e9)) -> Embedding:
+    """Discrete embedding of every template joint: A* on the reduced skeleton, then the dropped joints
+    back along the graph's shortest paths at the template's bone-length fractions."""
+    res = None
+    for th in thresholds:
+        res = astar(disc, sk, threshold=th)
+        if res is not None:
+            break
+    if res is None:
+        raise ValueError("no skeleton embedding found (the shape does not look humanoid)")
+    placed, cost, expanded, prob = res
+    red = prob.red
+    pos = np.zeros((len(sk), 3))
+    pos[red.joints[0]] = disc.centers[placed[0]]
+    for k in range(1, len(red.joints)):
+        path = prob.path(placed[red.parents[k]], placed[k])
+        pts = prob.along_path(path, prob.chain_fractions(k))
+        for j, x in zip(red.chains[k], pts):
+            pos[j] = x
+    pos = _extend_leaves(disc, sk, pos, vertices)
+    return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
+                     threshold=th)
+
+
+def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices: np.ndarray | None):
+    """Move each leaf joint from its sphere centre to the surface tip of its extremity.
+
+    The tip is the mesh vertex near the leaf sphere that reaches furthest along the blend of the
+    embedded chain's direction and the template's last-bone direction (a toe points forward even
+    though the leg points down; a hand tip follows the arm whatever the arm pose).
+    """
+    out = pos.copy()
+    if vertices is None:
+        return out
+    kids = sk.children
+    red = reduce(sk)
+    chain_start = {red.chains[k][-1]: red.chains[k][0] for k in range(1, len(red.joints))}
+    for j, p in enumerate(sk.parents):
+        if p < 0 or kids[j]:
+            continue
+        base = pos[chain_start.get(j, p)]
+        d_chain = _unit(pos[j] - base)
+        d_tpl = _unit(sk.positions[j] - sk.positions[p])
+        d = _unit(d_chain + d_tpl)
+        r = disc.radii[np.argmin(np.linalg.norm(disc.centers - pos[j], axis=1))]
+        near = np.linalg.norm(vertices - pos[j], axis=1) < 2.5 * r + 0.04
+        if not near.any():
+            continue
+        cand = vertices[near]
+        out[j] = cand[np.argmax((cand - pos[j]) @ d)]
+    return out

@@ -1,0 +1,346 @@
+"""Mesh stage: load, validate, weld, repair and normalise a humanoid mesh.
+
+Everything downstream works in a *normalised frame*: the mesh is translated so that its bounding-box
+centre is the origin and scaled so that its largest extent is 0.9 (Pinocchio's convention, Baran &
+Popović 2007), so all distances and thresholds are in the same units on every mesh. `Mesh.to_input`
+maps points back to the input file's coordinates; `Mesh.input_to_vertex` maps each vertex of the
+input file to its welded vertex.
+
+Orientation convention (as in ../shared/data): +Y up, facing +Z, character's left at +X.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NORMALISED_EXTENT = 0.9
+SUPPORTED_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+
+
+class MeshError(ValueError):
+    """A user-facing problem with an input mesh: one line, naming the file."""
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """What was found in, and done to, the input geometry."""
+
+    n_input_vertices: int
+    n_input_faces: int
+    n_vertices: int
+    n_faces: int
+    n_components: int
+    n_boundary_edges: int
+    n_nonmanifold_edges: int
+    n_unreferenced_dropped: int
+    n_welded: int
+    repairs: tuple[str, ...] = ()
+    orientation: "Orientation | None" = None
+
+    def as_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "orientation"}
+        d["repairs"] = list(self.repairs)
+        if self.orientation is not None:
+            d["orientation"] = self.orientation.as_dict()
+        return d
+
+
+@dataclass(frozen=True)
+class Orientation:
+    """Detected axes of the character in the input frame (indices 0=X, 1=Y, 2=Z, with sign)."""
+
+    up: tuple[int, int]  # (axis, sign)
+    forward: tuple[int, int]
+    ok: bool
+    message: str
+
+    def as_dict(self) -> dict:
+        names = "XYZ"
+        fmt = lambda a: ("+" if a[1] > 0 else "-") + names[a[0]]
+        return {"up": fmt(self.up), "forward": fmt(self.forward), "ok": self.ok, "message": self.message}
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A welded triangle mesh in the normalised frame.
+
+    vertices: (n, 3) float64, normalised frame (input = vertices @ rotation.T / scale + offset... see to_input)
+    faces: (m, 3) int64 into vertices
+    input_to_vertex: (n_input,) int64, the welded vertex of each input vertex (-1 if unreferenced)
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    input_to_vertex: np.ndarray
+    scale: float
+    offset: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    path: str | None = None
+    report: MeshReport | None = None
+
+    @property
+    def height(self) -> float:
+        """Extent along +Y in the normalised frame."""
+        return float(np.ptp(self.vertices[:, 1]))
+
+    def to_input(self, points) -> np.ndarray:
+        """Normalised-frame points → input-file coordinates."""
+        p = np.asarray(points, dtype=np.float64)
+        return (p / self.scale) @ self.rotation + self.offset
+
+    def from_input(self, points) -> np.ndarray:
+        """Input-file coordinates → normalised frame."""
+        p = np.asarray(points, dtype=np.float64)
+        return ((p - self.offset) @ self.rotation.T) * self.scale
+
+    @property
+    def input_height(self) -> float:
+        return self.height / self.scale
+
+
+# ----------------------------------------------------------------------------------------- loading
+
+def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types on garbage
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise MeshError(path, f"cannot read mesh ({msg[:120]})") from None
+    if not hasattr(loaded, "vertices") or not hasattr(loaded, "faces"):
+        raise MeshError(path, "file holds no triangle mesh")
+    v = np.asarray(loaded.vertices, dtype=np.float64)
+    f = np.asarray(loaded.faces, dtype=np.int64)
+    return v, f
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray, tol: float):
+    """Merge vertices closer than `tol` (grid-quantised), drop unreferenced vertices and degenerate faces.
+
+    Returns (vertices, faces, input_to_vertex, n_welded, n_unreferenced).
+    """
+    n = len(vertices)
+    referenced = np.zeros(n, bool)
+    referenced[faces.ravel()] = True
+    keys = np.round(vertices / tol).astype(np.int64)
+    keys[~referenced] = np.iinfo(np.int64).max  # never merge with unreferenced ones
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    # compact: keep only groups that are referenced
+    group_ref = np.zeros(len(first), bool)
+    group_ref[inverse[referenced]] = True
+    new_id = -np.ones(len(first), np.int64)
+    new_id[group_ref] = np.arange(group_ref.sum())
+    input_to_vertex = new_id[inverse]
+    input_to_vertex[~referenced] = -1
+    # position of each welded vertex = mean of its members
+    counts = np.bincount(input_to_vertex[referenced], minlength=group_ref.sum())
+    out_v = np.zeros((group_ref.sum(), 3))
+    np.add.at(out_v, input_to_vertex[referenced], vertices[referenced])
+    out_v /= counts[:, None]
+    f = input_to_vertex[faces]
+    good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[good]
+    # drop exact duplicate faces (same vertex set)
+    _, uniq = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    f = f[np.sort(uniq)]
+    n_welded = int(referenced.sum() - group_ref.sum())
+    return out_v, f, input_to_vertex, n_welded, int((~referenced).sum())
+
+
+def edge_topology(faces: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
+    """(boundary edges, non-manifold edges, connected components) of a triangle mesh."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    n_comp, _ = connected_components(a, directed=False)
+    used = np.zeros(n_vertices, bool)
+    used[faces.ravel()] = True
+    n_comp -= int((~used).sum())  # isolated vertices are not components
+    return int((counts == 1).sum()), int((counts > 2).sum()), int(n_comp)
+
+
+def find_mirror_plane(vertices: np.ndarray, extent: float) -> tuple[int, float, int] | None:
+    """Detect a half-body from mirror modelling: many vertices on a flat cut at one side of the box.
+
+    Returns (axis, plane coordinate, side sign: +1 if the body lies at coordinates > plane) or None.
+    Only the left-right axis X is considered, as mirror modelling of humanoids is about the sagittal plane.
+    """
+    axis = 0
+    x = vertices[:, axis]
+    tol = 1e-4 * extent
+    vals, counts = np.unique(np.round(x / tol).astype(np.int64), return_counts=True)
+    best = int(np.argmax(counts))
+    plane = vals[best] * tol
+    on = np.abs(x - plane) <= 2 * tol
+    if on.sum() < 12 or np.ptp(vertices[on, 1]) < 0.3 * np.ptp(vertices[:, 1]):
+        return None
+    lo, hi = x.min(), x.max()
+    if plane - lo < 0.05 * (hi - lo):
+        return axis, float(plane), +1
+    if hi - plane < 0.05 * (hi - lo):
+        return axis, float(plane), -1
+    return None
+
+
+def mirror_half_body(vertices, faces, axis: int, plane: float, tol: float):
+    """Complete a half-body by reflecting it across `plane`; faces lying in the plane (caps) are removed."""
+    v = vertices.copy()
+    on = np.abs(v[:, axis] - plane) <= tol
+    v[on, axis] = plane
+    cap = on[faces].all(axis=1)
+    f = faces[~cap]
+    m = v.copy()
+    m[:, axis] = 2 * plane - m[:, axis]
+    n = len(v)
+    mirrored_faces = f[:, ::-1] + n
+    # mirrored on-plane vertices are the originals
+    remap = np.arange(2 * n)
+    remap[n + np.flatnonzero(on)] = np.flatnonzero(on)
+    all_f = remap[np.vstack([f, mirrored_faces])]
+    return np.vstack([v, m]), all_f
+
+
+def detect_orientation(vertices: np.ndarray) -> Orientation:
+    """Guess the up and forward axes of a standing humanoid (A-pose or T-pose).
+
+    - the left-right axis is the one the body is most mirror-symmetric about;
+    - of the other two, the up axis is the longer one; its sign puts the narrow end (head) on top and the
+      wide end (two feet) at the bottom;
+    - forward is the remaining axis; its sign points to where the toes stick out of the lowest slab.
+    """
+    from scipy.spatial import cKDTree
+
+    c = 0.5 * (vertices.min(0) + vertices.max(0))
+    p = vertices - c
+    ext = np.ptp(vertices, axis=0)
+    rng = np.random.default_rng(0)
+    sample = p[rng.choice(len(p), size=min(len(p), 2000), replace=False)]
+    tree = cKDTree(p)
+    asym = []
+    for a in range(3):
+        r = sample.copy()
+        r[:, a] = -r[:, a]
+        asym.append(tree.query(r)[0].mean() / ext.max())
+    lr = int(np.argmin(asym))
+    others = [a for a in range(3) if a != lr]
+    up = others[int(np.argmax(ext[others]))]
+    if abs(ext[others[0]] - ext[others[1]]) < 0.1 * ext.max() and 1 in others:
+        up = 1  # ambiguous (e.g. T-pose seen from the side): trust the file's Y
+    fwd = [a for a in others if a != up][0]
+    h = p[:, up]
+    lo_slab = h < h.min() + 0.05 * ext[up]
+    hi_slab = h > h.max() - 0.05 * ext[up]
+    spread = lambda s: np.abs(p[s, lr]).mean() if s.any() else 0.0
+    up_sign = 1 if spread(lo_slab) >= spread(hi_slab) else -1
+    hs = h * up_sign
+    foot = hs < hs.min() + 0.04 * ext[up]
+    shin = (hs > hs.min() + 0.08 * ext[up]) & (hs < hs.min() + 0.2 * ext[up])
+    z = p[:, fwd]
+    foot_mid = 0.5 * (z[foot].max() + z[foot].min())
+    shin_mid = np.median(z[shin]) if shin.any() else np.median(z)
+    fwd_sign = 1 if foot_mid >= shin_mid else -1
+    ok = (up, up_sign) == (1, 1) and (fwd, fwd_sign) == (2, 1)
+    names = "XYZ"
+    msg = "upright, facing +Z" if ok else (
+        f"character appears to have up = {'+-'[up_sign < 0]}{names[up]} and forward = "
+        f"{'+-'[fwd_sign < 0]}{names[fwd]} (expected +Y up, facing +Z)")
+    return Orientation((up, up_sign), (fwd, fwd_sign), ok, msg)
+
+
+def orientation_rotation(o: Orientation) -> np.ndarray:
+    """Rotation R (rows = new axes) taking the detected frame to +Y up, +Z forward."""
+    up = np.zeros(3)
+    up[o.up[0]] = o.up[1]
+    fw = np.zeros(3)
+    fw[o.forward[0]] = o.forward[1]
+    x = np.cross(up, fw)
+    return np.stack([x, up, fw])
+
+
+def load_mesh(path, *, fix_orientation: bool = False, repair: bool = True) -> Mesh:
+    """Read a mesh file (OBJ, OFF, PLY, STL, glTF/GLB), validate, weld and normalise it.
+
+    Raises MeshError with a one-line message on any problem a user can fix.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise MeshError(path, "no such file")
+    if os.path.isdir(path):
+        raise MeshError(path, "is a folder, not a mesh file")
+    if not path.lower().endswith(SUPPORTED_SUFFIXES):
+        raise MeshError(path, f"unsupported file type (expected one of {', '.join(SUPPORTED_SUFFIXES)})")
+    if os.path.getsize(path) == 0:
+        raise MeshError(path, "file is empty")
+    v, f = _read_arrays(path)
+    return mesh_from_arrays(v, f, path=path, fix_orientation=fix_orientation, repair=repair)
+
+
+def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repair=True) -> Mesh:
+    """Build a normalised `Mesh` from raw arrays (see `load_mesh`)."""
+    where = path or "<arrays>"
+    v_in = np.asarray(vertices, dtype=np.float64)
+    f_in = np.asarray(faces, dtype=np.int64)
+    if v_in.ndim != 2 or v_in.shape[1] != 3 or len(v_in) == 0:
+        raise MeshError(where, "mesh has no vertices")
+    if f_in.ndim != 2 or f_in.shape[1] != 3 or len(f_in) == 0:
+        raise MeshError(where, "mesh has no triangle faces")
+    if f_in.min() < 0 or f_in.max() >= len(v_in):
+        raise MeshError(where, "faces index vertices that do not exist")
+    if not np.isfinite(v_in).all():
+        bad = int((~np.isfinite(v_in)).any(axis=1).sum())
+        raise MeshError(where, f"{bad} vertices have NaN or infinite coordinates")
+    extent = float(np.ptp(v_in[np.unique(f_in)], axis=0).max())
+    if not extent > 0:
+        raise MeshError(where, "mesh is degenerate (all vertices coincide)")
+
+    v, f, in2v, n_welded, n_unref = weld(v_in, f_in, tol=1e-6 * extent)
+    if len(f) < 4:
+        raise MeshError(where, "mesh has fewer than 4 non-degenerate faces")
+    repairs: list[str] = []
+    if n_welded:
+        repairs.append(f"welded {n_welded} coincident vertices")
+    n_boundary, n_nonman, n_comp = edge_topology(f, len(v))
+
+    if repair:
+        mp = find_mirror_plane(v, extent)
+        if mp is not None:
+            axis, plane, side = mp
+            n_half = len(v)
+            v2, f2 = mirror_half_body(v, f, axis, plane, tol=2e-4 * extent)
+            v, f, remap, _, _ = weld(v2, f2, tol=1e-6 * extent)
+            in2v = np.where(in2v >= 0, remap[np.maximum(in2v, 0)], -1)
+            repairs.append(f"half-body completed by mirroring across x = {plane:.4g} "
+                           f"({n_half} → {len(v)} vertices)")
+            n_boundary, n_nonman, n_comp = edge_topology(f, len(v))
+
+    orient = detect_orientation(v)
+    rotation = np.eye(3)
+    if not orient.ok and fix_orientation:
+        rotation = orientation_rotation(orient)
+        repairs.append(f"re-oriented: {orient.message}")
+    vr = v @ rotation.T
+    lo, hi = vr.min(0), vr.max(0)
+    centre = 0.5 * (lo + hi)
+    scale = NORMALISED_EXTENT / float((hi - lo).max())
+    v_norm = (vr - centre) * scale
+    offset = centre @ rotation  # input = (p/scale + centre) @ R  = p/scale @ R + centre @ R
+    report = MeshReport(
+        n_input_vertices=len(v_in), n_input_faces=len(f_in), n_vertices=len(v), n_faces=len(f),
+        n_components=n_comp, n_boundary_edges=n_boundary, n_nonmanifold_edges=n_nonman,
+        n_unreferenced_dropped=n_unref, n_welded=n_welded, repairs=tuple(repairs), orientation=orient,
+    )
+    return Mesh(vertices=v_norm, faces=f, input_to_vertex=in2v, scale=scale, offset=offset,
+                rotation=rotation, path=path, report=report)

@@ -1,0 +1,271 @@
+"""Continuous refinement stage: a jitted JAX energy over joint positions, solved with optimistix.
+
+Baran & Popović 2007, §3.4, re-written as a smooth objective. Summed over bones, with `s` samples
+along each bone:
+
+- medial: Pinocchio's term, min(distance to the medial surface, 0.001 + max(0, 0.05 − depth))², so a
+  bone must run near the medial surface unless it is deep inside (torso), counted above 0.003²;
+- proportions: within each chain of the reduced skeleton, each bone's share of the chain's length is
+  the template's share (scale-free, so any body size works);
+- symmetry: mirrored bones have equal lengths (Pinocchio's symmetric-pair term, as a squared log ratio);
+- direction: 1 − cos(bone, template bone), weak (it only breaks ties: the pose may differ);
+- anchor: the reduced joints stay near the discrete embedding (a weak quadratic).
+
+Leaf joints (tips on the surface) are held fixed; every other joint moves. `refine` solves it as least squares with Levenberg–Marquardt;
+because the solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined
+joints with respect to `RefineParams` (template proportions and directions, term weights) is the
+implicit-function-theorem gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .discretize import Discretization
+from .skeleton import Skeleton, reduce
+
+
+class RefineParams(NamedTuple):
+    """Differentiable parameters of the energy (a pytree of arrays)."""
+
+    template: "jax.Array"  # (n, 3) template rest positions (proportions and directions come from it)
+    w_medial: "jax.Array"
+    w_proportion: "jax.Array"
+    w_symmetry: "jax.Array"
+    w_direction: "jax.Array"
+    w_anchor: "jax.Array"
+    w_centre: "jax.Array"
+
+
+class RefineData(NamedTuple):
+    """Non-differentiated inputs: fields on the grid and the skeleton's index structure."""
+
+    depth: "jax.Array"  # (nx, ny, nz)
+    medial_dist: "jax.Array"  # (nx, ny, nz)
+    origin: "jax.Array"  # (3,)
+    spacing: "jax.Array"  # ()
+    bones: "jax.Array"  # (b, 2) parent, child
+    chain_of_bone: "jax.Array"  # (b,) index of the reduced chain holding the bone
+    sym_bones: "jax.Array"  # (p, 2) mirrored bone pairs
+    free: "jax.Array"  # (n,) 1 for joints that move, 0 for fixed
+    anchor_mask: "jax.Array"  # (n,) 1 for reduced joints
+    anchor: "jax.Array"  # (n, 3) the discrete embedding
+    surface: "jax.Array"  # (v, 3) mesh vertices
+    surface_area: "jax.Array"  # (v,) vertex areas (a third of the incident triangles' area)
+    centre_mask: "jax.Array"  # (n,) 1 for joints pulled to the centre of their cross-section
+    centre_radius: "jax.Array"  # (n,) radial reach of each joint's cross-section
+    first_child: "jax.Array"  # (n,) a child of each joint (itself for leaves)
+    bones_parent_of: "jax.Array"  # (n,) parent of each joint (-1 for the root)
+
+
+DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=5.0, w_symmetry=0.5, w_direction=0.02,
+                       w_anchor=1.0, w_centre=1.0)
+SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
+N_SAMPLES = 10
+MEDIAL_DEPTH = 0.065  # bones deeper than this (torso) are not pulled to the medial surface
+FIELD_SIDE = 136  # grid resolution 128 + margins (discretize.depth_grid)
+
+
+def _trilinear(field, origin, spacing, pts):
+    import jax.numpy as jnp
+    from jax.scipy.ndimage import map_coordinates
+
+    g = (pts - origin) / spacing
+    shape = jnp.array(field.shape, dtype=g.dtype)
+    g = jnp.clip(g, 0.0, shape - 1.0)
+    return map_coordinates(field, [g[..., 0], g[..., 1], g[..., 2]], order=1, mode="nearest")
+
+
+def residuals(y, args):
+    """Residual vector of the refinement; the energy is half its squared norm.
+
+    y: (n, 3) positions of all joints (fixed joints are overwritten by their embedding)."""
+    import jax.numpy as jnp
+
+    params, data = args
+    x = jnp.where(data.free[:, None] > 0, y, data.anchor)
+    a, b = x[data.bones[:, 0]], x[data.bones[:, 1]]
+    t = (jnp.arange(N_SAMPLES, dtype=x.dtype) + 0.5) / N_SAMPLES
+    samples = a[:, None, :] * (1 - t[None, :, None]) + b[:, None, :] * t[None, :, None]
+    md = _trilinear(data.medial_dist, data.origin, data.spacing, samples)
+    dp = _trilinear(data.depth, data.origin, data.spacing, samples)
+    r_med = jnp.sqrt(params.w_medial / N_SAMPLES) * md.ravel()
+    r_out = jnp.sqrt(params.w_medial * 100.0 / N_SAMPLES) * jnp.maximum(0.0, 0.002 - dp).ravel()
+
+    tpl = params.template
+    tb = tpl[data.bones[:, 1]] - tpl[data.bones[:, 0]]
+    tl = jnp.sqrt((tb ** 2).sum(-1) + 1e-12)
+    bl = jnp.sqrt(((b - a) ** 2).sum(-1) + 1e-12)
+    chain_len = jnp.zeros(bl.shape[0], x.dtype).at[data.chain_of_bone].add(bl)
+    tchain_len = jnp.zeros(bl.shape[0], x.dtype).at[data.chain_of_bone].add(tl)
+    share = bl / chain_len[data.chain_of_bone]
+    tshare = tl / tchain_len[data.chain_of_bone]
+    r_prop = jnp.sqrt(params.w_proportion) * (share - tshare)
+
+    la, lb = bl[data.sym_bones[:, 0]], bl[data.sym_bones[:, 1]]
+    r_sym = jnp.sqrt(params.w_symmetry) * jnp.log(la / lb)
+
+    r_dir = jnp.sqrt(params.w_direction) * ((b - a) / bl[:, None] - tb / tl[:, None]).ravel()
+    r_anchor = jnp.sqrt(params.w_anchor) * (data.anchor_mask[:, None] * (x - data.anchor)).ravel() / 0.05
+    r_centre = jnp.sqrt(params.w_centre) * centring(x, data).ravel()
+    return jnp.concatenate([r_med, r_out, r_prop, r_sym, r_dir, r_anchor, r_centre])
+
+
+def energy(y, args):
+    """The refinement energy ½‖residuals‖² (a pure fn(y, args) for any optimistix minimiser)."""
+    r = residuals(y, args)
+    return 0.5 * (r ** 2).sum()
+
+
+def centring(x, data):
+    """Residuals (x_j − c_j(x)) / 0.01: each chain joint sits at the centre of the mesh's cross-section
+    through it, perpendicular to the chain (a soft, area-weighted slab of surface around the joint)."""
+    import jax.numpy as jnp
+
+    parent = jnp.maximum(data.bones_parent_of, 0)
+    u_in = x - x[parent]
+    u_out = x[data.first_child] - x
+    unit = lambda v: v / jnp.sqrt((v ** 2).sum(-1, keepdims=True) + 1e-12)
+    t = unit(unit(u_in) + unit(u_out))
+    rel = data.surface[None, :, :] - x[:, None, :]  # (n, v, 3)
+    along = (rel * t[:, None, :]).sum(-1)
+    radial2 = (rel ** 2).sum(-1) - along ** 2
+    w = data.surface_area[None, :] * jnp.exp(-(along / SLAB) ** 2
+                                             - radial2 / data.centre_radius[:, None] ** 2)
+    c = (w[..., None] * data.surface[None]).sum(1) / (w.sum(1)[:, None] + 1e-20)
+    return data.centre_mask[:, None] * (x - c) / 0.01
+
+
+@dataclass(frozen=True)
+class Refinement:
+    positions: np.ndarray
+    energy_before: float
+    energy_after: float
+    steps: int
+    success: bool
+
+
+def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
+          faces: np.ndarray):
+    """Arrays for `energy`: (RefineParams with default weights, RefineData)."""
+    import jax.numpy as jnp
+    import scipy.ndimage as ndi
+
+    g = disc.grid
+    medial_mask = np.zeros(g.depth.shape, bool)
+    idx = np.round((disc.medial - g.origin) / g.spacing).astype(int)
+    medial_mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    medial_dist = ndi.distance_transform_edt(~medial_mask) * g.spacing
+    # pad to a fixed cube so that one compiled solver serves every mesh
+    side = max(FIELD_SIDE, *g.depth.shape)
+    pad = [(0, side - s) for s in g.depth.shape]
+    depth = np.pad(g.depth, pad, constant_values=-1.0)
+    medial_dist = np.pad(medial_dist, pad, constant_values=1.0)
+    red = reduce(sk)
+    bones = sk.bones
+    chain_of = np.zeros(len(sk), int)
+    for c, chain in enumerate(red.chains):
+        for j in chain[1:]:
+            chain_of[j] = c
+    chain_of_bone = chain_of[bones[:, 1]]
+    bone_index = {int(ch): i for i, (_, ch) in enumerate(bones)}
+    sym = [(bone_index[a], bone_index[b]) for a, b in sk.symmetric if a in bone_index and b in bone_index]
+    kids = sk.children
+    free = np.array([1.0 if kids[j] else 0.0 for j in range(len(sk))])
+    anchor_mask = np.zeros(len(sk))
+    anchor_mask[list(red.joints)] = 1.0
+    anchor_mask *= free
+    f32 = jnp.float32
+    tri = vertices[faces]
+    fa = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    varea = np.bincount(faces.ravel(), weights=np.repeat(fa / 3, 3), minlength=len(vertices))
+    first_child = np.array([kids[j][0] if kids[j] else j for j in range(len(sk))])
+    # chain-interior joints (one parent, one child) are centred in their cross-section
+    centre_mask = np.array([1.0 if (sk.parents[j] >= 0 and len(kids[j]) == 1) else 0.0
+                            for j in range(len(sk))])
+    radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
+    data = RefineData(
+        depth=jnp.asarray(depth, f32), medial_dist=jnp.asarray(medial_dist, f32),
+        origin=jnp.asarray(g.origin, f32), spacing=jnp.asarray(g.spacing, f32),
+        bones=jnp.asarray(bones), chain_of_bone=jnp.asarray(chain_of_bone),
+        sym_bones=jnp.asarray(np.array(sym, int).reshape(-1, 2)), free=jnp.asarray(free, f32),
+        anchor_mask=jnp.asarray(anchor_mask, f32), anchor=jnp.asarray(initial, f32),
+        surface=jnp.asarray(vertices, f32), surface_area=jnp.asarray(varea / varea.mean(), f32),
+        centre_mask=jnp.asarray(centre_mask, f32), centre_radius=jnp.asarray(radius, f32),
+        first_child=jnp.asarray(first_child), bones_parent_of=jnp.asarray(np.array(sk.parents)))
+    params = default_params(sk)
+    return params, data
+
+
+def default_params(sk: Skeleton, **weights) -> RefineParams:
+    import jax.numpy as jnp
+
+    w = {**DEFAULT_WEIGHTS, **weights}
+    return RefineParams(template=jnp.asarray(sk.positions, jnp.float32),
+                        **{k: jnp.asarray(v, jnp.float32) for k, v in w.items()})
+
+
+def solve(params: RefineParams, data: RefineData, y0, max_steps: int = 100):
+    """Minimise `energy` (as least squares, optimistix Levenberg–Marquardt); differentiable w.r.t.
+    params through the implicit adjoint."""
+    return _solve_jit(params, data, y0, max_steps)
+
+
+def _solve_impl(params, data, y0, max_steps):
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
+    sol = optx.least_squares(residuals, solver, y0, args=(params, data), max_steps=max_steps,
+                             throw=False, adjoint=optx.ImplicitAdjoint())
+    import jax.numpy as jnp
+
+    x = jnp.where(data.free[:, None] > 0, sol.value, data.anchor)
+    return x, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+def _make_jit():
+    import jax
+
+    return jax.jit(_solve_impl, static_argnames=("max_steps",))
+
+
+_JIT = None
+
+
+def _solve_jit(params, data, y0, max_steps):
+    global _JIT
+    if _JIT is None:
+        _JIT = _make_jit()
+    return _JIT(params, data, y0, max_steps=max_steps)
+
+
+def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
+           faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100) -> Refinement:
+    """Refine the discrete embedding's joint positions (normalised frame)."""
+    import jax
+    import jax.numpy as jnp
+
+    p0, data = build(disc, sk, initial, vertices, faces)
+    params = p0 if params is None else params
+    y0 = jnp.asarray(initial, jnp.float32)
+    e0 = float(_energy_jit()(y0, (params, data)))
+    x, steps, ok = solve(params, data, y0, max_steps)
+    e1 = float(_energy_jit()(x, (params, data)))
+    jax.block_until_ready(x)
+    return Refinement(positions=np.asarray(x, np.float64), energy_before=e0, energy_after=e1,
+                      steps=int(steps), success=bool(ok))
+
+
+_EJIT = None
+
+
+def _energy_jit():
+    global _EJIT
+    if _EJIT is None:
+        import jax
+
+        _EJIT = jax.jit(energy)
+    return _EJIT
