@@ -9,7 +9,10 @@ along each bone:
   the template's share (scale-free, so any body size works);
 - symmetry: mirrored bones have equal lengths (Pinocchio's symmetric-pair term, as a squared log ratio);
 - direction: 1 − cos(bone, template bone), weak (it only breaks ties: the pose may differ);
-- anchor: the reduced joints stay near the discrete embedding (a weak quadratic).
+- anchor: the reduced joints stay near the discrete embedding (a weak quadratic);
+- centring: chain joints sit at the centre of the mesh's cross-section through them;
+- mirror: mirrored joints are reflections of each other across the sagittal plane and central
+  joints lie on it (rest poses are symmetric; set w_mirror = 0 for an asymmetric pose).
 
 Leaf joints (tips on the surface) are held fixed; every other joint moves. `refine` solves it as least squares with Levenberg–Marquardt;
 because the solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined
@@ -38,6 +41,7 @@ class RefineParams(NamedTuple):
     w_direction: "jax.Array"
     w_anchor: "jax.Array"
     w_centre: "jax.Array"
+    w_mirror: "jax.Array"
 
 
 class RefineData(NamedTuple):
@@ -53,19 +57,23 @@ class RefineData(NamedTuple):
     free: "jax.Array"  # (n,) 1 for joints that move, 0 for fixed
     anchor_mask: "jax.Array"  # (n,) 1 for reduced joints
     anchor: "jax.Array"  # (n, 3) the discrete embedding
-    surface: "jax.Array"  # (v, 3) mesh vertices
-    surface_area: "jax.Array"  # (v,) vertex areas (a third of the incident triangles' area)
+    surface: "jax.Array"  # (n, k, 3) uniform surface samples near each joint
     centre_mask: "jax.Array"  # (n,) 1 for joints pulled to the centre of their cross-section
     centre_radius: "jax.Array"  # (n,) radial reach of each joint's cross-section
     first_child: "jax.Array"  # (n,) a child of each joint (itself for leaves)
+    sym_joints: "jax.Array"  # (p, 2) mirrored joint pairs (left, right)
+    central: "jax.Array"  # (n,) 1 for joints without a mirror partner
+    dir_weight: "jax.Array"  # (b,) 1 for pose-invariant (torso, girdle, foot) bones, LIMB_DIRECTION for limbs
     bones_parent_of: "jax.Array"  # (n,) parent of each joint (-1 for the root)
 
 
-DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=5.0, w_symmetry=0.5, w_direction=0.02,
-                       w_anchor=1.0, w_centre=1.0)
+DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=5.0, w_symmetry=0.5, w_direction=1.0,
+                       w_anchor=1.0, w_centre=1.0, w_mirror=0.3)
 SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
 N_SAMPLES = 10
 MEDIAL_DEPTH = 0.065  # bones deeper than this (torso) are not pulled to the medial surface
+LIMB_DIRECTION = 0.02  # direction weight of limb bones relative to torso bones
+NEIGHBOURS = 384  # surface samples per joint for the cross-section term
 FIELD_SIDE = 136  # grid resolution 128 + margins (discretize.depth_grid)
 
 
@@ -108,10 +116,18 @@ def residuals(y, args):
     la, lb = bl[data.sym_bones[:, 0]], bl[data.sym_bones[:, 1]]
     r_sym = jnp.sqrt(params.w_symmetry) * jnp.log(la / lb)
 
-    r_dir = jnp.sqrt(params.w_direction) * ((b - a) / bl[:, None] - tb / tl[:, None]).ravel()
+    r_dir = (jnp.sqrt(params.w_direction * data.dir_weight)[:, None]
+             * ((b - a) / bl[:, None] - tb / tl[:, None])).ravel()
     r_anchor = jnp.sqrt(params.w_anchor) * (data.anchor_mask[:, None] * (x - data.anchor)).ravel() / 0.05
     r_centre = jnp.sqrt(params.w_centre) * centring(x, data).ravel()
-    return jnp.concatenate([r_med, r_out, r_prop, r_sym, r_dir, r_anchor, r_centre])
+
+    # mirror symmetry about the sagittal plane x = plane (the mean of the pairs' midpoints)
+    xl, xr = x[data.sym_joints[:, 0]], x[data.sym_joints[:, 1]]
+    plane = 0.5 * (xl[:, 0] + xr[:, 0]).mean()
+    r_mirror = jnp.sqrt(params.w_mirror) / 0.01 * jnp.concatenate([
+        (0.5 * (xl[:, 0] + xr[:, 0]) - plane), xl[:, 1] - xr[:, 1], xl[:, 2] - xr[:, 2],
+        data.central * data.free * (x[:, 0] - plane)])
+    return jnp.concatenate([r_med, r_out, r_prop, r_sym, r_dir, r_anchor, r_centre, r_mirror])
 
 
 def energy(y, args):
@@ -130,12 +146,11 @@ def centring(x, data):
     u_out = x[data.first_child] - x
     unit = lambda v: v / jnp.sqrt((v ** 2).sum(-1, keepdims=True) + 1e-12)
     t = unit(unit(u_in) + unit(u_out))
-    rel = data.surface[None, :, :] - x[:, None, :]  # (n, v, 3)
+    rel = data.surface - x[:, None, :]  # (n, k, 3)
     along = (rel * t[:, None, :]).sum(-1)
     radial2 = (rel ** 2).sum(-1) - along ** 2
-    w = data.surface_area[None, :] * jnp.exp(-(along / SLAB) ** 2
-                                             - radial2 / data.centre_radius[:, None] ** 2)
-    c = (w[..., None] * data.surface[None]).sum(1) / (w.sum(1)[:, None] + 1e-20)
+    w = jnp.exp(-(along / SLAB) ** 2 - radial2 / data.centre_radius[:, None] ** 2)
+    c = (w[..., None] * data.surface).sum(1) / (w.sum(1)[:, None] + 1e-20)
     return data.centre_mask[:, None] * (x - c) / 0.01
 
 
@@ -179,12 +194,13 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     anchor_mask[list(red.joints)] = 1.0
     anchor_mask *= free
     f32 = jnp.float32
-    tri = vertices[faces]
-    fa = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    varea = np.bincount(faces.ravel(), weights=np.repeat(fa / 3, 3), minlength=len(vertices))
+    near = surface_neighbourhoods(vertices, faces, initial)
     first_child = np.array([kids[j][0] if kids[j] else j for j in range(len(sk))])
-    # chain-interior joints (one parent, one child) are centred in their cross-section
-    centre_mask = np.array([1.0 if (sk.parents[j] >= 0 and len(kids[j]) == 1) else 0.0
+    dir_weight, first_of_side_chain = _bone_roles(sk, red, bones)
+    # chain-interior joints (one parent, one child) are centred in their cross-section, except the
+    # first joint of a side chain (hip, clavicle): it sits inside the torso, where no section is
+    centre_mask = np.array([1.0 if (sk.parents[j] >= 0 and len(kids[j]) == 1
+                                    and j not in first_of_side_chain) else 0.0
                             for j in range(len(sk))])
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     data = RefineData(
@@ -193,11 +209,55 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
         bones=jnp.asarray(bones), chain_of_bone=jnp.asarray(chain_of_bone),
         sym_bones=jnp.asarray(np.array(sym, int).reshape(-1, 2)), free=jnp.asarray(free, f32),
         anchor_mask=jnp.asarray(anchor_mask, f32), anchor=jnp.asarray(initial, f32),
-        surface=jnp.asarray(vertices, f32), surface_area=jnp.asarray(varea / varea.mean(), f32),
+        surface=jnp.asarray(near, f32),
         centre_mask=jnp.asarray(centre_mask, f32), centre_radius=jnp.asarray(radius, f32),
-        first_child=jnp.asarray(first_child), bones_parent_of=jnp.asarray(np.array(sk.parents)))
+        sym_joints=jnp.asarray(np.array(sk.symmetric, int).reshape(-1, 2)),
+        central=jnp.asarray((sk.mirror_of() == np.arange(len(sk))).astype(np.float32)),
+        first_child=jnp.asarray(first_child), dir_weight=jnp.asarray(dir_weight, f32), bones_parent_of=jnp.asarray(np.array(sk.parents)))
     params = default_params(sk)
     return params, data
+
+
+def _bone_roles(sk: Skeleton, red, bones: np.ndarray):
+    """Which bones keep the template's direction whatever the pose.
+
+    Pose-invariant: bones of the central chains (spine, neck: chains without a mirror), the first bone
+    of every chain (the girdle: hips → hip joint, chest → clavicle) and bones the template holds
+    within 45° of horizontal (clavicle → shoulder, the feet). Limb bones (arms, legs) follow the pose.
+    """
+    mirror = sk.mirror_of()
+    w = np.full(len(bones), LIMB_DIRECTION)
+    first_of_side = set()
+    child_bone = {int(c): i for i, (_, c) in enumerate(bones)}
+    for chain in red.chains[1:]:
+        central = mirror[chain[-1]] == chain[-1]
+        for pos, j in enumerate(chain[1:]):
+            i = child_bone[j]
+            v = sk.positions[j] - sk.positions[sk.parents[j]]
+            flat = abs(v[1]) < 0.7 * np.linalg.norm(v)
+            if central or pos == 0 or flat:
+                w[i] = 1.0
+        if not central and len(chain) > 2:
+            first_of_side.add(chain[1])
+    return w, first_of_side
+
+
+def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: int = NEIGHBOURS,
+                           seed: int = 0) -> np.ndarray:
+    """(n_joints, k, 3): the k nearest of n_samples area-uniform surface samples to each joint."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    f = rng.choice(len(faces), size=n_samples, p=area / area.sum())
+    u, v = rng.random(n_samples), rng.random(n_samples)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[f]
+    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    _, idx = cKDTree(pts).query(joints, k=k)
+    return pts[idx]
 
 
 def default_params(sk: Skeleton, **weights) -> RefineParams:

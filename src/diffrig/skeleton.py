@@ -131,31 +131,32 @@ class Skeleton:
 
 
 # ------------------------------------------------------------------------------- default template
-# Rest positions in units of standing height (feet at y = 0, top of head at y = 1), A-pose with the
-# arms 50° below horizontal. Proportions follow the classic anthropometric segment table of
-# Drillis & Contini (1966) as given in Winter, "Biomechanics and Motor Control of Human Movement":
-# hip joint 0.530 H, knee 0.285 H, ankle 0.039 H, shoulder 0.818 H, upper arm 0.186 H, forearm 0.146 H,
-# hand 0.108 H, hip width 0.191 H, shoulder width 0.259 H, foot length 0.152 H.
+# Rest positions in units of standing height (feet at y = 0, top of head at y = 1), A-pose. The layout is
+# that of the MakeHuman base mesh's CMU-compatible rig (CC0, MakeHuman's own joint placement rules),
+# rounded and made exactly symmetric: a template from one reference humanoid, as Pinocchio's was
+# hand-made from one. Proportions agree with anthropometric tables (Drillis & Contini 1966: hip joint
+# 0.53 H, knee 0.27-0.29 H, ankle 0.04 H, shoulder 0.81-0.82 H). The MakeHuman base mesh is therefore
+# in-sample for the template; every other mesh is held out.
 
 _HALF = [  # name, parent, (x, y, z) for the character's left side (+X); right side is mirrored
-    ("clavicle", "chest", (0.020, 0.800, 0.010)),
-    ("shoulder", "clavicle", (0.105, 0.815, 0.000)),
-    ("elbow", "shoulder", (0.225, 0.676, -0.005)),
-    ("wrist", "elbow", (0.319, 0.564, 0.005)),
-    ("hand_end", "wrist", (0.388, 0.481, 0.010)),
-    ("hip", "hips", (0.065, 0.515, 0.000)),
-    ("knee", "hip", (0.080, 0.285, 0.010)),
-    ("ankle", "knee", (0.090, 0.039, -0.015)),
-    ("toe", "ankle", (0.095, 0.010, 0.085)),
-    ("toe_end", "toe", (0.098, 0.005, 0.130)),
+    ("clavicle", "chest", (0.016, 0.802, 0.033)),
+    ("shoulder", "clavicle", (0.101, 0.805, 0.000)),
+    ("elbow", "shoulder", (0.188, 0.700, -0.001)),
+    ("wrist", "elbow", (0.259, 0.637, 0.097)),
+    ("hand_end", "wrist", (0.272, 0.604, 0.163)),
+    ("hip", "hips", (0.066, 0.519, -0.001)),
+    ("knee", "hip", (0.095, 0.268, 0.011)),
+    ("ankle", "knee", (0.132, 0.043, -0.009)),
+    ("toe", "ankle", (0.139, 0.010, 0.073)),
+    ("toe_end", "toe", (0.139, 0.010, 0.085)),
 ]
 _CENTRE = [
-    ("hips", None, (0.0, 0.540, 0.0)),
-    ("spine", "hips", (0.0, 0.620, -0.005)),
-    ("chest", "spine", (0.0, 0.740, -0.005)),
-    ("neck", "chest", (0.0, 0.845, -0.005)),
-    ("head", "neck", (0.0, 0.900, 0.005)),
-    ("head_end", "head", (0.0, 1.000, 0.0)),
+    ("hips", None, (0.0, 0.534, 0.0)),
+    ("spine", "hips", (0.0, 0.658, 0.007)),
+    ("chest", "spine", (0.0, 0.750, -0.013)),
+    ("neck", "chest", (0.0, 0.844, -0.005)),
+    ("head", "neck", (0.0, 0.909, 0.001)),
+    ("head_end", "head", (0.0, 0.995, -0.004)),
 ]
 
 
