@@ -130,6 +130,48 @@ class _Problem:
         s = fractions * cum[-1]
         return np.stack([np.interp(s, cum, pts[:, a]) for a in range(3)], axis=1)
 
+    def paths_from(self, a: int, targets: np.ndarray) -> np.ndarray:
+        """Shortest paths from sphere a to every target at once: (n_targets, L) node matrix, a first,
+        padded with -1 after each target (unreachable targets give a row of -1)."""
+        pred = self.d.pred[a]
+        cur = targets.astype(np.int64).copy()
+        cur[~np.isfinite(self.d.dist[a, targets])] = -1
+        steps = [cur.copy()]
+        while True:
+            live = (cur >= 0) & (cur != a)
+            if not live.any():
+                break
+            nxt = np.where(live, pred[np.maximum(cur, 0)], -1)
+            cur = np.where(live, nxt, -1)
+            steps.append(cur.copy())
+        rev = np.stack(steps, axis=1)  # target first, then towards a, -1 after a
+        length = (rev >= 0).sum(1)
+        L = rev.shape[1]
+        idx = length[:, None] - 1 - np.arange(L)[None, :]
+        out = np.where(idx >= 0, np.take_along_axis(rev, np.maximum(idx, 0), axis=1), -1)
+        return out
+
+    def along_paths(self, nodes: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+        """Vectorised `along_path` for a padded node matrix: (n_paths, len(fractions), 3)."""
+        c = self.d.centers
+        valid = nodes >= 0
+        pts = c[np.maximum(nodes, 0)]
+        seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1) * (valid[:, 1:])
+        cum = np.concatenate([np.zeros((len(nodes), 1)), np.cumsum(seg, axis=1)], axis=1)
+        total = cum[:, -1]
+        s = fractions[None, :] * total[:, None]  # (P, F)
+        # segment index: last node with cum <= s (among valid nodes)
+        last = valid.sum(1) - 1
+        j = (cum[:, None, :] <= s[:, :, None] + 1e-15).sum(-1) - 1
+        j = np.clip(j, 0, np.maximum(last - 1, 0)[:, None])
+        j1 = np.minimum(j + 1, last[:, None])
+        c0 = np.take_along_axis(cum, j, axis=1)
+        c1 = np.take_along_axis(cum, j1, axis=1)
+        w = np.where(c1 > c0, (s - c0) / np.maximum(c1 - c0, 1e-15), 0.0)
+        p0 = np.take_along_axis(pts, j[..., None], axis=1)
+        p1 = np.take_along_axis(pts, j1[..., None], axis=1)
+        return p0 + w[..., None] * (p1 - p0)
+
     # ------------------------------------------------------------------ parent-only terms
     def pair_terms(self, k: int, sp: int) -> dict:
         """Weighted terms of placing reduced joint k at each candidate, given only its parent's sphere."""
@@ -166,33 +208,34 @@ class _Problem:
         # 7 bone orientation of the chain's sub-bones, placed along the path
         fr = self.chain_fractions(k)
         t_sub = np.diff(self.tpl[list(chain)], axis=0)
-        bo = np.zeros(len(cand))
+        nodes = self.paths_from(sp, cand)  # (n_cand, L), sp first, -1 padded
+        valid = nodes >= 0
         mem = np.full((len(cand), self.n), -1, np.int32)
-        for ci, s in enumerate(cand):
-            if not reach[ci]:
-                continue
-            path = self.path(sp, s)
-            mem[ci, path] = np.arange(len(path))
-            if len(t_sub) > 1 and len(path) > 1:
-                pts = self.along_path(path, fr)
-                sub = np.diff(pts, axis=0)
-                dt = (_unit(sub) * _unit(t_sub)).sum(1)
-                gfac = 1 + np.clip(-dt, 0, 0.5) * 10
-                ln2 = (sub ** 2).sum(1) / self.scale_h ** 2
-                bo[ci] = (ln2 * 50 * ((1 - dt) * gfac) ** 2).sum()
+        rows = np.repeat(np.arange(len(cand)), nodes.shape[1])
+        cols = np.tile(np.arange(nodes.shape[1]), len(cand))
+        ok = valid.ravel()
+        mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
+        pts = self.along_paths(nodes, fr)  # (n_cand, len(fr), 3)
+        sub = np.diff(pts, axis=1)
+        dt = (_unit(sub) * _unit(t_sub)[None]).sum(-1)
+        gfac = 1 + np.clip(-dt, 0, 0.5) * 10
+        ln2 = (sub ** 2).sum(-1) / self.scale_h ** 2
+        bo = (ln2 * 50 * ((1 - dt) * gfac) ** 2).sum(1) if len(t_sub) > 1 else np.zeros(len(cand))
+        bo = np.where(reach, bo, 0.0)
         out["bone_orientation"] = WEIGHTS["bone_orientation"] * bo
         # 8 leaf at an extremity: no neighbour continues the leaf's direction
         le = np.zeros(len(cand))
         if not self.sk.children[self.red.joints[k]]:
+            length = valid.sum(1)
+            prev = nodes[np.arange(len(cand)), np.maximum(length - 2, 0)]
+            inc = _unit(c[cand] - c[prev])
             for ci, s in enumerate(cand):
                 if not reach[ci] or s == sp:
                     continue
-                path = self.path(sp, s)
-                inc = _unit(c[s] - c[path[-2]]) if len(path) > 1 else _unit(e[ci])
-                for j in self.adj[s]:
-                    if r[j] >= 0.5 * r[s] and _unit(c[j] - c[s]) @ inc > 0.8:
-                        le[ci] = 1.0
-                        break
+                nb = np.array(self.adj[s], int)
+                if len(nb):
+                    cont = (r[nb] >= 0.5 * r[s]) & ((_unit(c[nb] - c[s]) @ inc[ci]) > 0.8)
+                    le[ci] = float(cont.any())
         out["leaf_extremity"] = WEIGHTS["leaf_extremity"] * le
         unreachable = np.where(reach, 0.0, REJECT)
         total = sum(out.values()) + unreachable

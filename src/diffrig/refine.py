@@ -55,6 +55,7 @@ class RefineData(NamedTuple):
     chain_of_bone: "jax.Array"  # (b,) index of the reduced chain holding the bone
     sym_bones: "jax.Array"  # (p, 2) mirrored bone pairs
     free: "jax.Array"  # (n,) 1 for joints that move, 0 for fixed
+    free_index: "jax.Array"  # (m,) indices of the joints that move (the unknowns)
     anchor_mask: "jax.Array"  # (n,) 1 for reduced joints
     anchor: "jax.Array"  # (n, 3) the discrete embedding
     surface: "jax.Array"  # (n, k, 3) uniform surface samples near each joint
@@ -67,7 +68,7 @@ class RefineData(NamedTuple):
     bones_parent_of: "jax.Array"  # (n,) parent of each joint (-1 for the root)
 
 
-DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=5.0, w_symmetry=0.5, w_direction=1.0,
+DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=100.0, w_symmetry=0.5, w_direction=1.0,
                        w_anchor=1.0, w_centre=1.0, w_mirror=0.3)
 SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
 N_SAMPLES = 10
@@ -90,11 +91,11 @@ def _trilinear(field, origin, spacing, pts):
 def residuals(y, args):
     """Residual vector of the refinement; the energy is half its squared norm.
 
-    y: (n, 3) positions of all joints (fixed joints are overwritten by their embedding)."""
+    y: (m, 3) positions of the joints that move (`data.free_index`); the others keep `data.anchor`."""
     import jax.numpy as jnp
 
     params, data = args
-    x = jnp.where(data.free[:, None] > 0, y, data.anchor)
+    x = data.anchor.at[data.free_index].set(y)
     a, b = x[data.bones[:, 0]], x[data.bones[:, 1]]
     t = (jnp.arange(N_SAMPLES, dtype=x.dtype) + 0.5) / N_SAMPLES
     samples = a[:, None, :] * (1 - t[None, :, None]) + b[:, None, :] * t[None, :, None]
@@ -208,6 +209,7 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
         origin=jnp.asarray(g.origin, f32), spacing=jnp.asarray(g.spacing, f32),
         bones=jnp.asarray(bones), chain_of_bone=jnp.asarray(chain_of_bone),
         sym_bones=jnp.asarray(np.array(sym, int).reshape(-1, 2)), free=jnp.asarray(free, f32),
+        free_index=jnp.asarray(np.flatnonzero(free)),
         anchor_mask=jnp.asarray(anchor_mask, f32), anchor=jnp.asarray(initial, f32),
         surface=jnp.asarray(near, f32),
         centre_mask=jnp.asarray(centre_mask, f32), centre_radius=jnp.asarray(radius, f32),
@@ -268,38 +270,39 @@ def default_params(sk: Skeleton, **weights) -> RefineParams:
                         **{k: jnp.asarray(v, jnp.float32) for k, v in w.items()})
 
 
-def solve(params: RefineParams, data: RefineData, y0, max_steps: int = 100):
+def solve(params: RefineParams, data: RefineData, y0, max_steps: int = 100, rtol: float = 1e-4,
+          atol: float = 1e-5):
     """Minimise `energy` (as least squares, optimistix Levenberg–Marquardt); differentiable w.r.t.
-    params through the implicit adjoint."""
-    return _solve_jit(params, data, y0, max_steps)
+    params through the implicit adjoint. y0: (n, 3) start for all joints; returns all joints."""
+    return _solve_jit(params, data, y0, max_steps, rtol, atol)
 
 
-def _solve_impl(params, data, y0, max_steps):
+def _solve_impl(params, data, y0, max_steps, rtol, atol):
     import optimistix as optx
 
-    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
-    sol = optx.least_squares(residuals, solver, y0, args=(params, data), max_steps=max_steps,
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    sol = optx.least_squares(residuals, solver, y0[data.free_index], args=(params, data), max_steps=max_steps,
                              throw=False, adjoint=optx.ImplicitAdjoint())
     import jax.numpy as jnp
 
-    x = jnp.where(data.free[:, None] > 0, sol.value, data.anchor)
+    x = data.anchor.at[data.free_index].set(sol.value)
     return x, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
 def _make_jit():
     import jax
 
-    return jax.jit(_solve_impl, static_argnames=("max_steps",))
+    return jax.jit(_solve_impl, static_argnames=("max_steps", "rtol", "atol"))
 
 
 _JIT = None
 
 
-def _solve_jit(params, data, y0, max_steps):
+def _solve_jit(params, data, y0, max_steps, rtol, atol):
     global _JIT
     if _JIT is None:
         _JIT = _make_jit()
-    return _JIT(params, data, y0, max_steps=max_steps)
+    return _JIT(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
 def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
@@ -311,9 +314,9 @@ def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np
     p0, data = build(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
     y0 = jnp.asarray(initial, jnp.float32)
-    e0 = float(_energy_jit()(y0, (params, data)))
+    e0 = float(_energy_jit()(y0[data.free_index], (params, data)))
     x, steps, ok = solve(params, data, y0, max_steps)
-    e1 = float(_energy_jit()(x, (params, data)))
+    e1 = float(_energy_jit()(x[data.free_index], (params, data)))
     jax.block_until_ready(x)
     return Refinement(positions=np.asarray(x, np.float64), energy_before=e0, energy_after=e1,
                       steps=int(steps), success=bool(ok))
