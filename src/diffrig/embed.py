@@ -39,6 +39,7 @@ WEIGHTS = {
     "disjoint": 0.033,
 }
 REJECT = np.inf
+LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
 
 
@@ -349,7 +350,7 @@ def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expans
 
 
 def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None,
-          thresholds=(1.0, 2.0, 5.0, 1e9)) -> Embedding:
+          thresholds=(1.0, 2.0, 5.0)) -> Embedding:
     """Discrete embedding of every template joint: A* on the reduced skeleton, then the dropped joints
     back along the graph's shortest paths at the template's bone-length fractions."""
     res = None
@@ -369,8 +370,38 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
         for j, x in zip(red.chains[k], pts):
             pos[j] = x
     pos = _extend_leaves(disc, sk, pos, vertices)
+    problem = humanoid_problem(prob, placed)
+    if problem:
+        raise ValueError(f"does not look humanoid: {problem}")
     return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
                      threshold=th)
+
+
+def humanoid_problem(prob: "_Problem", placed) -> str | None:
+    """Why an embedding is not a plausible limbed figure, or None.
+
+    A box or a blob admits a cheap embedding too; what it lacks are limbs. Each foot must end a leg
+    thinner than the root's sphere (median sphere radius along the outer half of the
+    path ≤ LIMB_RADIUS_RATIO × root radius), and the feet must be on separate legs: joined only through the body (graph distance
+    ≥ 1.5 × straight distance).
+    """
+    d, red, sk = prob.d, prob.red, prob.sk
+    r_root = d.radii[placed[0]]
+    for k in range(1, len(red.joints)):
+        j = red.joints[k]
+        if k not in prob.feet:
+            continue
+        path = prob.path(placed[red.parents[k]], placed[k])
+        outer = path[len(path) // 2:]
+        if len(outer) and np.median(d.radii[outer]) > LIMB_RADIUS_RATIO * r_root:
+            return f"'{sk.names[j]}' ends no leg (the path is as thick as the body)"
+    for k, m in prob.red_mirror.items():
+        if m > k and k in prob.feet:
+            a, b = placed[k], placed[m]
+            straight = np.linalg.norm(d.centers[a] - d.centers[b])
+            if straight > 0 and d.dist[a, b] < 1.5 * straight:
+                return f"'{sk.names[red.joints[k]]}' and its mirror are not separate limbs"
+    return None
 
 
 def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices: np.ndarray | None):
