@@ -203,7 +203,7 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
         raise ValueError("mesh encloses no volume (it is open or flat)")
     medial, mdepth = medial_samples(grid, inside, dirs)
     if len(medial) < 10:
-        raise ValueError("mesh interior is too thin to find a medial surface")
+        raise ValueError("no medial surface found (the shape is too thin or has no parts)")
     centers, radii = pack_spheres(medial, mdepth, max_spheres)
     edges = sphere_graph(centers, radii, grid)
     n = len(centers)

@@ -113,11 +113,17 @@ def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
 
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
+    except (ImportError, UnicodeDecodeError):  # undecodable bytes in a text format
+        raise MeshError(path, f"not a readable {os.path.splitext(path)[1][1:].upper()} file") from None
     except Exception as exc:  # trimesh raises many types on garbage
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise MeshError(path, f"cannot read mesh ({msg[:120]})") from None
-    if not hasattr(loaded, "vertices") or not hasattr(loaded, "faces"):
+    if not hasattr(loaded, "vertices"):
         raise MeshError(path, "file holds no triangle mesh")
+    if not hasattr(loaded, "faces") or len(loaded.faces) == 0:
+        if len(getattr(loaded, "vertices", ())) == 0:
+            raise MeshError(path, "mesh has no vertices")
+        raise MeshError(path, "mesh has no triangle faces (only points)")
     v = np.asarray(loaded.vertices, dtype=np.float64)
     f = np.asarray(loaded.faces, dtype=np.int64)
     return v, f
@@ -179,6 +185,9 @@ def find_mirror_plane(vertices: np.ndarray, extent: float) -> tuple[int, float, 
     Only the left-right axis X is considered, as mirror modelling of humanoids is about the sagittal plane.
     """
     axis = 0
+    ext = np.ptp(vertices, axis=0)
+    if ext[1] < ext.max():  # a standing half-body is tallest along Y (a body lying down is not one)
+        return None
     x = vertices[:, axis]
     tol = 1e-4 * extent
     vals, counts = np.unique(np.round(x / tol).astype(np.int64), return_counts=True)

@@ -236,6 +236,8 @@ def read_rignet(path) -> tuple[Skeleton, dict]:
                 continue
             try:
                 if t[0] == "joints":
+                    if len(t) != 5:
+                        raise ValueError
                     pos[t[1]] = [float(x) for x in t[2:5]]
                 elif t[0] == "root":
                     root = t[1]
@@ -252,7 +254,7 @@ def read_rignet(path) -> tuple[Skeleton, dict]:
     sym = []
     names = set(pos)
     for n in pos:  # CMU / Mixamo / Cesium left-right conventions
-        for a, b in (("Left", "Right"), ("_L", "_R"), ("L", "R")):
+        for a, b in (("Left", "Right"), ("_L", "_R"), ("_l", "_r"), ("L", "R")):
             if a in n and n.replace(a, b, 1) in names and n.replace(a, b, 1) != n:
                 sym.append([n, n.replace(a, b, 1)])
                 break

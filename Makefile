@@ -1,0 +1,57 @@
+# diffrig: developer entry points.
+#
+#   make setup   create .venv (if missing) and install diffrig editable with its dev extra
+#   make demo    rig the bundled demo mesh, write out/demo/rig.json
+#   make test    run the test suite (pytest; non-zero exit on any failure)
+#   make bench   run benchmarks/bench_rig.py
+#   make clean   remove outputs and caches (keeps .venv; `make distclean` removes it too)
+#
+# Needs only python3 (>= 3.11) with pip and venv; everything else is installed into .venv.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+DEMO_MESH := src/diffrig/data/default.obj
+DEMO_OUT  := out/demo
+
+.DEFAULT_GOAL := help
+.PHONY: help setup demo test bench clean distclean
+
+help:
+	@echo "targets: setup demo test bench clean distclean"
+
+# The interpreter of the virtualenv stands for "the venv exists". If creating it fails half-way,
+# drop the interpreter link so that the next run tries again instead of using a venv without pip.
+$(PY):
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "diffrig needs Python >= 3.11, $(PYTHON) is " + sys.version.split()[0])'
+	@echo "creating $(VENV) with $(PYTHON)"
+	@$(PYTHON) -m venv $(VENV) || { rm -f $(PY); echo "error: '$(PYTHON) -m venv' failed (on Debian/Ubuntu: apt-get install python3-venv)" >&2; exit 1; }
+
+# Reinstall only when pyproject.toml changes (or the venv is new). Order-only on $(PY), so the
+# interpreter's timestamp does not trigger a reinstall. The stamp is written after a successful install.
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e '.[dev]'
+	@touch $@
+
+setup: $(STAMP)
+
+demo: setup
+	$(VENV)/bin/diffrig rig $(DEMO_MESH) -o $(DEMO_OUT)
+	@test -f $(DEMO_OUT)/rig.json
+	@echo "demo output: $(DEMO_OUT)/rig.json"
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) benchmarks/bench_rig.py
+
+clean:
+	rm -rf out build .pytest_cache .jax_cache test-artifacts src/*.egg-info
+	find . -path ./$(VENV) -prune -o -type d -name __pycache__ -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

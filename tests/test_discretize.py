@@ -1,0 +1,175 @@
+"""Discretization stage: the depth field against analytic distances, medial samples, packed spheres
+and the sphere graph; and that real multi-part / seam-split meshes discretize."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+import diffrig
+from diffrig.discretize import discretize
+
+from conftest import shared_file
+
+CAP_RADIUS, CAP_LENGTH = 0.1, 0.7  # capsule along Z: a segment of length 0.7, total extent 0.9
+BOX = np.array([0.3, 0.9, 0.2])  # box extents
+
+
+def capsule_depth(p):
+    """Analytic signed distance of the capsule, positive inside."""
+    p = np.asarray(p, float)
+    z = np.clip(p[..., 2], -CAP_LENGTH / 2, CAP_LENGTH / 2)
+    return CAP_RADIUS - np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - z) ** 2)
+
+
+def box_depth(p):
+    q = np.abs(np.asarray(p, float)) - BOX / 2
+    outside = np.linalg.norm(np.maximum(q, 0), axis=-1)
+    inside = np.minimum(q.max(-1), 0)
+    return -(outside + inside)
+
+
+@pytest.fixture(scope="module")
+def capsule():
+    cap = trimesh.creation.capsule(height=CAP_LENGTH, radius=CAP_RADIUS, count=[48, 48])
+    assert cap.is_watertight
+    return discretize(np.asarray(cap.vertices), np.asarray(cap.faces))
+
+
+@pytest.fixture(scope="module")
+def box():
+    b = trimesh.creation.box(BOX)
+    return discretize(np.asarray(b.vertices), np.asarray(b.faces))
+
+
+def _grid_points(grid):
+    idx = np.stack(np.meshgrid(*[np.arange(s) for s in grid.depth.shape], indexing="ij"), -1)
+    return grid.origin + grid.spacing * idx.reshape(-1, 3), grid.depth.reshape(-1)
+
+
+@pytest.mark.parametrize("shape", ["capsule", "box"])
+def test_depth_sign_and_accuracy_on_grid(request, shape):
+    d = request.getfixturevalue(shape)
+    exact = capsule_depth if shape == "capsule" else box_depth
+    h = d.grid.spacing
+    assert h == pytest.approx(0.9 / 128)
+    pts, depth = _grid_points(d.grid)
+    a = exact(pts)
+    clear = np.abs(a) > 1.0 * h
+    assert (np.sign(depth[clear]) == np.sign(a[clear])).all()  # > 0 inside, < 0 outside
+    assert (depth[a > 1.0 * h] > 0).sum() > 1000
+    # exact (closest point) inside; outside, beyond a narrow band, a distance transform to the inside
+    # voxels (off by up to sqrt(3) h at corners); grid points exactly on a face (the box's top and
+    # bottom lie on grid planes) may fall on either side
+    inside = a > 0.5 * h
+    assert np.abs(depth[inside] - a[inside]).max() < 1.5 * h
+    assert np.abs(depth - a).max() < 2.0 * h
+
+
+@pytest.mark.parametrize("point", [(0, 0, 0), (0.05, 0, 0.2), (0, 0.09, -0.3), (0, 0, 0.42),
+                                   (0.115, 0, 0), (0.06, 0.06, 0.1), (0, 0, 0.455), (0.08, 0.0, -0.4)])
+def test_capsule_depth_at_points(capsule, point):
+    h = capsule.grid.spacing
+    got = float(capsule.grid.depth_at(np.array(point, float)))
+    assert got == pytest.approx(float(capsule_depth(point)), abs=1.5 * h)
+
+
+def test_box_depth_at_points(box):
+    h = box.grid.spacing
+    pts = np.array([[0, 0, 0], [0.1, 0.3, 0.05], [-0.14, -0.44, 0.09], [0.16, 0, 0], [0, 0.46, -0.02]])
+    np.testing.assert_allclose(box.grid.depth_at(pts), box_depth(pts), atol=1.5 * h)
+
+
+def test_capsule_medial_samples_on_axis(capsule):
+    h = capsule.grid.spacing
+    m = capsule.medial
+    assert len(m) >= 50
+    off_axis = np.hypot(m[:, 0], m[:, 1])
+    assert off_axis.max() < 1.5 * h
+    assert np.abs(m[:, 2]).max() <= CAP_LENGTH / 2 + 1.5 * h
+    # they cover the axis, not just a piece of it
+    assert m[:, 2].min() < -CAP_LENGTH / 2 + 0.05 and m[:, 2].max() > CAP_LENGTH / 2 - 0.05
+    np.testing.assert_allclose(capsule.medial_depth, capsule_depth(m), atol=1.5 * h)
+
+
+@pytest.mark.parametrize("shape", ["capsule", "box"])
+def test_spheres_inside(request, shape):
+    d = request.getfixturevalue(shape)
+    exact = capsule_depth if shape == "capsule" else box_depth
+    h = d.grid.spacing
+    assert len(d.centers) == len(d.radii) >= 2
+    assert (d.grid.depth_at(d.centers) > 0).all()
+    assert (exact(d.centers) > 0).all()
+    assert (d.radii > 0).all()
+    assert (d.radii <= exact(d.centers) + 1.5 * h).all()  # a sphere does not stick out of the shape
+    assert (np.diff(d.radii) <= 1e-12).all()  # packed largest first
+    assert d.root_sphere == 0
+
+
+def _check_graph(d):
+    n = len(d.centers)
+    e = d.edges
+    assert e.ndim == 2 and e.shape[1] == 2 and len(e) >= n - 1
+    assert (e[:, 0] != e[:, 1]).all() and e.min() >= 0 and e.max() < n
+    a = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    assert connected_components(a, directed=False)[0] == 1
+    dist = d.dist
+    assert dist.shape == (n, n)
+    assert np.isfinite(dist).all()
+    np.testing.assert_allclose(dist, dist.T, atol=1e-12)
+    np.testing.assert_allclose(np.diag(dist), 0.0, atol=1e-12)
+    # a path is never shorter than the straight line between its ends
+    euclid = np.linalg.norm(d.centers[:, None] - d.centers[None], axis=-1)
+    assert (dist >= euclid - 1e-9).all()
+    # the triangle inequality, on random triples
+    rng = np.random.default_rng(0)
+    i, j, k = rng.integers(0, n, size=(3, 5000))
+    assert (dist[i, k] <= dist[i, j] + dist[j, k] + 1e-9).all()
+    # paths recovered from the predecessors have the graph distance as length
+    for a_, b_ in rng.integers(0, n, size=(20, 2)):
+        p = d.path(int(a_), int(b_))
+        assert p[0] == a_ and p[-1] == b_
+        length = np.linalg.norm(np.diff(d.centers[p], axis=0), axis=1).sum()
+        assert length == pytest.approx(dist[a_, b_], abs=1e-9)
+    # every edge's segment stays inside the shape
+    t = np.linspace(0, 1, 11)[None, :, None]
+    seg = d.centers[e[:, 0], None] * (1 - t) + d.centers[e[:, 1], None] * t
+    assert (d.grid.depth_at(seg) > 0).all()
+
+
+def test_capsule_graph(capsule):
+    _check_graph(capsule)
+    assert capsule.extremity.sum() >= 1
+
+
+def test_real_mesh_graph(small_problem):
+    d = small_problem.disc
+    _check_graph(d)
+    assert len(d.centers) > 50
+    assert d.extremity.sum() >= 5  # head, two hands, two feet
+    assert (d.grid.depth_at(d.centers) > 0).all()
+
+
+@pytest.mark.parametrize("relative", ["meshes/soma/soma_base_body.obj", "meshes/cesium/CesiumMan.obj"])
+def test_multi_part_and_seam_split_meshes(relative):
+    m = diffrig.load_mesh(shared_file(relative))
+    d = discretize(m.vertices, m.faces)
+    assert len(d.medial) > 500
+    assert len(d.centers) > 50
+    assert d.extremity.sum() >= 5
+    assert (d.grid.depth_at(d.centers) > 0).all()
+    _check_graph(d)
+    # the sphere graph spans the whole figure, head to feet
+    lo, hi = m.vertices[:, 1].min(), m.vertices[:, 1].max()
+    assert d.centers[:, 1].min() < lo + 0.1 and d.centers[:, 1].max() > hi - 0.1
+
+
+def test_flat_mesh_is_refused():
+    # a single flat sheet (two triangles) encloses no volume
+    v = np.array([[0, 0, 0], [0.9, 0, 0], [0.9, 0.9, 0], [0, 0.9, 0]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    with pytest.raises(ValueError):
+        discretize(v, f)

@@ -1,0 +1,81 @@
+"""Discrete embedding (A* over the sphere graph) on real lowpoly meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffrig import reduce
+
+from conftest import SMALL_MESH, Problem, shared_file
+
+OTHER_LOWPOLY = ["meshes/lowpoly/human_female.obj", "meshes/lowpoly/anime_male.obj",
+                 "meshes/lowpoly/anime_female.obj"]
+FOOT = {"ankle", "toe", "toe_end"}
+
+
+@pytest.fixture(scope="module", params=[SMALL_MESH] + OTHER_LOWPOLY, ids=lambda p: p.split("/")[-1])
+def problem(request, small_problem):
+    if request.param == SMALL_MESH:
+        return small_problem
+    return Problem(shared_file(request.param))
+
+
+def test_every_reduced_joint_placed(problem):
+    sk, d, e = problem.skeleton, problem.disc, problem.embedding
+    red = reduce(sk)
+    assert len(e.spheres) == len(red.joints) == 7
+    assert all(0 <= s < len(d.centers) for s in e.spheres)
+    assert e.positions.shape == (len(sk), 3)
+    assert np.isfinite(e.positions).all()
+    np.testing.assert_allclose(e.positions[red.joints[0]], d.centers[e.spheres[0]])  # the root
+    # leaf joints (except the "fat" head_end, which may take any large sphere) sit on extremities
+    kids = sk.children
+    for k, j in enumerate(red.joints):
+        if not kids[j] and j not in sk.fat:
+            assert d.extremity[e.spheres[k]], sk.names[j]
+    # no two limbs ends on the same sphere
+    leaf_spheres = [e.spheres[k] for k, j in enumerate(red.joints) if not kids[j]]
+    assert len(set(leaf_spheres)) == len(leaf_spheres)
+
+
+def test_penalty_finite(problem):
+    e = problem.embedding
+    assert np.isfinite(e.penalty) and e.penalty >= 0
+    assert e.penalty < e.threshold
+    assert e.expanded >= 1
+
+
+def test_anatomy(problem):
+    sk, e = problem.skeleton, problem.embedding
+    pos = dict(zip(sk.names, e.positions))
+    y = {n: p[1] for n, p in pos.items()}
+    # head highest
+    assert max(y, key=y.get) == "head_end"
+    # feet lowest: the lowest joints are foot joints, and every foot joint is below every knee
+    lowest = sorted(y, key=y.get)[:4]
+    assert all(n.split("_", 1)[1] in FOOT for n in lowest), lowest
+    for side in ("left_", "right_"):
+        assert max(y[side + f] for f in FOOT) < min(y["left_knee"], y["right_knee"])
+        assert y[side + "knee"] < y[side + "hip"] < y[side + "shoulder"] < y["head_end"]
+    # the character's left is +X
+    for n in ("hand_end", "wrist", "elbow", "shoulder", "knee", "ankle", "toe_end"):
+        assert pos["left_" + n][0] > 0 > pos["right_" + n][0], n
+    # toes point forward (+Z) from the ankles
+    for side in ("left_", "right_"):
+        assert pos[side + "toe_end"][2] > pos[side + "ankle"][2]
+
+
+def test_joints_inside_and_leaves_on_surface(problem):
+    sk, m, d, e = problem.skeleton, problem.mesh, problem.disc, problem.embedding
+    h = d.grid.spacing
+    kids = sk.children
+    depth = d.grid.depth_at(e.positions)
+    for j, n in enumerate(sk.names):
+        if kids[j]:
+            assert depth[j] > 0, n  # inner joints inside the body
+        else:
+            # leaves are moved to the surface tip of their extremity: a mesh vertex
+            gap = np.linalg.norm(m.vertices - e.positions[j], axis=1).min()
+            assert gap < 1e-9, n
+            assert abs(depth[j]) < 2 * h, n

@@ -1,0 +1,88 @@
+"""The whole pipeline on real meshes: accuracy against a ground-truth rig, and the Rig object's contract."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import diffrig
+
+from conftest import input_vertices, shared_file
+
+GT_MESH = "meshes/makehuman/mh_female_child/mh_female_child.obj"
+GT_RIG = "meshes/makehuman/mh_female_child/mh_female_child_cmu_mb_rig.txt"
+# Landmark mean error, % of the mesh height. Measured 2.43 % when this test was written (at d4c2258;
+# 4.18 % at 987bef3); bound = 1.3 x that, capped at 6 %. The algorithm is being tuned: tighten as it
+# improves.
+MEASURED_MEAN_ERROR_PCT = 2.43
+MEAN_ERROR_BOUND_PCT = min(6.0, round(1.3 * MEASURED_MEAN_ERROR_PCT, 1))
+
+
+def landmark_errors(rig: "diffrig.Rig", gt_skeleton, convention: dict, height: float) -> dict:
+    """Distance of each landmark joint to its ground-truth joint, as % of the mesh height."""
+    return {lm: 100.0 * float(np.linalg.norm(rig.joint(lm) - gt_skeleton.positions[gt_skeleton.index(g)]))
+            / height for lm, g in convention.items()}
+
+
+@pytest.fixture(scope="module")
+def ground_truth_rig():
+    return diffrig.rig(shared_file(GT_MESH))
+
+
+def test_landmark_error_against_ground_truth(shared_data, ground_truth_rig):
+    conventions = json.loads((shared_data / "landmarks.json").read_text())
+    convention = conventions["conventions"]["cmu_mb"]
+    assert set(convention) == set(diffrig.LANDMARKS) == set(conventions["landmarks"])
+    gt, _ = diffrig.read_rignet(shared_file(GT_RIG))
+    height = float(np.ptp(input_vertices(shared_file(GT_MESH))[:, 1]))  # Y extent of the input mesh
+    errors = landmark_errors(ground_truth_rig, gt, convention, height)
+    mean = float(np.mean(list(errors.values())))
+    print(f"\nmh_female_child landmark mean error: {mean:.2f} % of height (bound {MEAN_ERROR_BOUND_PCT} %); "
+          + ", ".join(f"{k} {v:.1f}" for k, v in errors.items()))
+    assert mean < MEAN_ERROR_BOUND_PCT, errors
+    # no single landmark far off (a swapped or misplaced limb shows here)
+    assert max(errors.values()) < 15.0, errors
+
+
+def test_ground_truth_rig_left_right(ground_truth_rig):
+    r = ground_truth_rig
+    for n in ("hip", "knee", "ankle", "shoulder", "elbow", "hand_end"):
+        assert r.joint("left_" + n)[0] > r.joint("right_" + n)[0], n
+
+
+def test_rig_contract(small_rig, small_mesh_path):
+    r = small_rig
+    sk = r.skeleton
+    assert sk.names == diffrig.humanoid().names
+    assert r.positions.shape == (26, 3) and np.isfinite(r.positions).all()
+    # positions are in input coordinates; `normalised` is the same in the mesh's normalised frame
+    np.testing.assert_allclose(r.positions, r.mesh.to_input(r.normalised), atol=1e-9)
+    np.testing.assert_allclose(r.joint("left_knee"), r.positions[sk.index("left_knee")])
+    v = input_vertices(small_mesh_path)
+    slack = 1e-6 * np.ptp(v, axis=0).max()
+    assert (r.positions >= v.min(0) - slack).all() and (r.positions <= v.max(0) + slack).all()
+    for stage in ("load", "discretize", "embed", "refine"):
+        assert r.timings_s[stage] >= 0
+    assert r.timings_s["total"] == pytest.approx(sum(r.timings_s[s] for s in
+                                                     ("load", "discretize", "embed", "refine")))
+    d = r.to_json()
+    assert d["format"] == "diffrig-rig/1"
+    assert json.loads(json.dumps(d)) == d  # plain JSON types only
+    assert [j["name"] for j in d["joints"]] == list(sk.names)
+    np.testing.assert_allclose([j["position"] for j in d["joints"]], r.positions, atol=1e-6)
+    emb = r.diagnostics["embedding"]
+    assert np.isfinite(emb["penalty"])
+
+
+def test_write_rig_json(small_rig, tmp_path):
+    path = diffrig.write_rig_json(small_rig, tmp_path / "out")
+    assert json.loads(open(path).read()) == json.loads(json.dumps(small_rig.to_json()))
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["rig.json"]
+
+
+def test_progress_reports_each_stage(small_rig):
+    stages = []
+    diffrig.rig(small_rig.mesh, progress=stages.append, refine=False)
+    assert stages == ["load", "discretize", "embed"]

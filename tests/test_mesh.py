@@ -1,0 +1,325 @@
+"""Mesh stage: reading every supported format, welding, the normalised frame, bad input, orientation
+detection and repair of half bodies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+import diffrig
+from diffrig import MeshError, load_mesh
+from diffrig.mesh import NORMALISED_EXTENT, detect_orientation, edge_topology, mesh_from_arrays
+
+from conftest import SMALL_MESH, input_vertices, shared_file
+
+LOWPOLY = ["meshes/lowpoly/human_male.obj", "meshes/lowpoly/human_female.obj",
+           "meshes/lowpoly/anime_male.obj", "meshes/lowpoly/anime_female.obj"]
+UPRIGHT = LOWPOLY + ["meshes/cesium/CesiumMan.obj", "meshes/soma/soma_base_body.obj",
+                     "meshes/makehuman/mh_female_child/mh_female_child.obj"]
+HALF_BODIES = ["meshes/open/human_half_female.obj", "meshes/open/human_half_male.obj"]
+
+
+def _raw(relative):
+    tm = trimesh.load(str(shared_file(relative)), process=False, force="mesh")
+    return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+
+
+def _rotation(axis: int, degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    r = np.eye(3)
+    r[i, i] = r[j, j] = c
+    r[i, j], r[j, i] = -s, s
+    return r
+
+
+# ------------------------------------------------------------------------------------------ formats
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory):
+    """The small mesh written in every supported format (trimesh export), keyed by a label."""
+    src = trimesh.load(str(shared_file(SMALL_MESH)), process=False, force="mesh")
+    folder = tmp_path_factory.mktemp("formats")
+    out = {}
+    for label, name, kwargs in [
+        ("obj", "m.obj", dict(file_type="obj")),
+        ("off", "m.off", dict(file_type="off")),
+        ("ply-ascii", "a.ply", dict(file_type="ply", encoding="ascii")),
+        ("ply-binary", "b.ply", dict(file_type="ply", encoding="binary")),
+        ("glb", "m.glb", dict(file_type="glb")),
+        ("stl-binary", "b.stl", dict(file_type="stl")),
+        ("stl-ascii", "a.stl", dict(file_type="stl_ascii")),
+    ]:
+        data = src.export(**kwargs)
+        path = folder / name
+        path.write_bytes(data if isinstance(data, bytes) else data.encode())
+        out[label] = path
+    return out
+
+
+@pytest.mark.parametrize("label", ["obj", "off", "ply-ascii", "ply-binary", "glb", "stl-binary",
+                                   "stl-ascii"])
+def test_formats_give_the_same_welded_mesh(converted, label):
+    reference = load_mesh(shared_file(SMALL_MESH))
+    m = load_mesh(converted[label])
+    assert len(m.vertices) == len(reference.vertices) == 713
+    assert len(m.faces) == len(reference.faces)
+    # same geometry in the same normalised frame (the welded order may differ: match nearest)
+    from scipy.spatial import cKDTree
+
+    gap, match = cKDTree(reference.vertices).query(m.vertices)
+    assert gap.max() < 1e-5
+    assert len(np.unique(match)) == len(m.vertices)
+    assert m.scale == pytest.approx(reference.scale, rel=1e-6)
+
+
+def test_ply_encodings_really_differ(converted):
+    """Guard for the test above: the ascii and binary PLY copies are what their names say."""
+    assert b"format ascii" in converted["ply-ascii"].read_bytes()[:200]
+    assert b"format binary" in converted["ply-binary"].read_bytes()[:200]
+
+
+def test_stl_triangle_soup_is_welded(converted):
+    """STL stores three separate corners per triangle: welding must find the shared vertices."""
+    m = load_mesh(converted["stl-binary"])
+    r = m.report
+    assert r.n_input_vertices == 3 * r.n_input_faces
+    assert r.n_welded == r.n_input_vertices - 713
+    assert r.n_components == 1
+    assert r.n_boundary_edges == 0
+    assert any("welded" in s for s in r.repairs)
+
+
+# ------------------------------------------------------------------------------------------ welding
+
+def test_cesium_pieces_weld_into_one_body():
+    v, f = _raw("meshes/cesium/CesiumMan.obj")
+    _, _, n_raw_components = edge_topology(f, len(v))
+    assert n_raw_components == 138  # split at UV seams in the file
+    m = load_mesh(shared_file("meshes/cesium/CesiumMan.obj"))
+    r = m.report
+    assert r.n_components == 1
+    assert r.n_welded > 0 and len(m.vertices) == r.n_input_vertices - r.n_welded
+    assert r.n_boundary_edges == 0
+    assert any("welded" in s for s in r.repairs)
+    # every input vertex maps to a welded vertex at the same place
+    back = m.to_input(m.vertices[m.input_to_vertex])
+    np.testing.assert_allclose(back, v, atol=1e-6 * np.ptp(v, axis=0).max())
+
+
+def test_unreferenced_vertices_dropped_and_input_map():
+    box = trimesh.creation.box((0.4, 1.0, 0.2))
+    v = np.asarray(box.vertices, float)
+    f = np.asarray(box.faces, np.int64)
+    # insert two unreferenced vertices, one of them far away (it must not change the frame)
+    far = np.array([[100.0, 100.0, 100.0], [0.05, 0.05, 0.05]])
+    v2 = np.vstack([v[:3], far, v[3:]])
+    f2 = np.where(f >= 3, f + 2, f)
+    # and a coincident duplicate of vertex 0, used by the first face
+    v2 = np.vstack([v2, v2[0]])
+    f2[0, np.flatnonzero(f2[0] == 0)] = len(v2) - 1
+    assert (f2[0] == len(v2) - 1).any()
+
+    m = mesh_from_arrays(v2, f2, path="arrays.obj")
+    r = m.report
+    assert r.n_input_vertices == len(v2) == 11
+    assert len(m.vertices) == 8
+    assert r.n_unreferenced_dropped == 2
+    assert r.n_welded == 1
+    assert r.n_components == 1 and r.n_boundary_edges == 0 and r.n_nonmanifold_edges == 0
+    assert m.input_to_vertex.shape == (len(v2),)
+    assert (m.input_to_vertex[[3, 4]] == -1).all()
+    ref = m.input_to_vertex >= 0
+    assert ref.sum() == 9
+    np.testing.assert_allclose(m.to_input(m.vertices[m.input_to_vertex[ref]]), v2[ref], atol=1e-12)
+    assert m.input_to_vertex[-1] == m.input_to_vertex[0]  # the duplicate joins vertex 0
+    # the far unreferenced vertex does not enter the frame: the box's own height is 0.9
+    assert np.ptp(m.vertices, axis=0).max() == pytest.approx(NORMALISED_EXTENT)
+    assert m.input_height == pytest.approx(1.0)
+    # faces are the box's 12 triangles, in welded indices
+    assert len(m.faces) == 12 and m.faces.max() < 8
+
+
+# ----------------------------------------------------------------------------------- normalised frame
+
+@pytest.mark.parametrize("relative", [SMALL_MESH, "meshes/makehuman/mh_female_child/mh_female_child.obj"])
+def test_normalised_frame_and_round_trip(relative):
+    path = shared_file(relative)
+    m = load_mesh(path)
+    lo, hi = m.vertices.min(0), m.vertices.max(0)
+    assert np.max(hi - lo) == pytest.approx(NORMALISED_EXTENT, rel=1e-9)
+    np.testing.assert_allclose(0.5 * (lo + hi), 0.0, atol=1e-12)
+    v = input_vertices(path)
+    # to_input of the welded vertices gives the input file's vertices
+    np.testing.assert_allclose(m.to_input(m.vertices[m.input_to_vertex]), v,
+                               atol=1e-6 * np.ptp(v, axis=0).max())
+    # from_input and to_input are inverse (on arbitrary points, not just vertices)
+    pts = np.random.default_rng(0).uniform(-5, 5, size=(50, 3))
+    np.testing.assert_allclose(m.from_input(m.to_input(pts)), pts, atol=1e-10)
+    np.testing.assert_allclose(m.to_input(m.from_input(pts)), pts, atol=1e-9)
+    assert m.input_height == pytest.approx(np.ptp(v[:, 1]), rel=1e-9)
+
+
+# ---------------------------------------------------------------------------------------- bad input
+
+BAD_FILES = {
+    "empty.obj": b"",
+    "garbage.obj": b"this is not a mesh\n!@#$%^&*() 12 ab\nlorem ipsum\n",
+    "binary_noise.obj": bytes(np.random.default_rng(1).integers(0, 256, 3000, dtype=np.uint8)),
+    "nan.obj": b"v nan 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n",
+    "inf.obj": b"v 0 0 0\nv inf 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n",
+    "no_faces.obj": b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n",
+    "flat.obj": b"v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n",
+    "mesh.xyz": b"0 0 0\n1 0 0\n0 1 0\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_FILES))
+def test_bad_files_raise_mesh_error(tmp_path, name):
+    path = tmp_path / name
+    path.write_bytes(BAD_FILES[name])
+    with pytest.raises(MeshError) as info:
+        load_mesh(path)
+    message = str(info.value)
+    assert str(path) in message
+    assert "\n" not in message
+
+
+def test_missing_file_and_folder_raise_mesh_error(tmp_path):
+    with pytest.raises(MeshError, match="no such file"):
+        load_mesh(tmp_path / "missing.obj")
+    folder = tmp_path / "folder.obj"
+    folder.mkdir()
+    with pytest.raises(MeshError):
+        load_mesh(folder)
+
+
+def test_bad_arrays_raise_mesh_error():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])
+    mesh_from_arrays(v, f)  # the valid tetrahedron loads
+    bad_v = v.copy()
+    bad_v[2, 1] = np.nan
+    with pytest.raises(MeshError, match="NaN"):
+        mesh_from_arrays(bad_v, f)
+    with pytest.raises(MeshError):
+        mesh_from_arrays(v, np.zeros((0, 3), int))
+    with pytest.raises(MeshError):
+        mesh_from_arrays(np.zeros((0, 3)), f)
+    with pytest.raises(MeshError):
+        mesh_from_arrays(v, f + 10)  # faces index vertices that do not exist
+
+
+# -------------------------------------------------------------------------------------- orientation
+
+@pytest.mark.parametrize("relative", UPRIGHT)
+def test_real_meshes_are_upright_facing_z(relative):
+    m = load_mesh(shared_file(relative))
+    o = m.report.orientation
+    assert o.ok, o.message
+    assert o.up == (1, 1) and o.forward == (2, 1)
+    assert not any("re-oriented" in s for s in m.report.repairs)
+
+
+ROTATIONS = {
+    "lying_down_x+90": _rotation(0, 90),
+    "lying_down_x-90": _rotation(0, -90),
+    "facing_away_y180": _rotation(1, 180),
+    "facing_side_y90": _rotation(1, 90),
+    "on_its_side_z90": _rotation(2, 90),
+}
+
+
+def _orientation_cases():
+    for relative in ["meshes/lowpoly/human_male.obj", "meshes/lowpoly/human_female.obj",
+                     "meshes/cesium/CesiumMan.obj"]:
+        for name in ROTATIONS:
+            yield pytest.param(relative, name, id=f"{relative.split('/')[-1]}-{name}")
+
+
+@pytest.mark.parametrize("relative,rotation", list(_orientation_cases()))
+def test_rotated_mesh_detected_and_fixed(relative, rotation):
+    v, f = _raw(relative)
+    rotated = v @ ROTATIONS[rotation].T
+    upright = mesh_from_arrays(v, f)
+
+    m = mesh_from_arrays(rotated, f, path="rotated.obj")
+    assert not m.report.orientation.ok
+    assert "expected +Y up, facing +Z" in m.report.orientation.message
+    assert not any("mirroring" in s for s in m.report.repairs)
+    with pytest.raises(diffrig.RigError, match="fix-orientation"):
+        diffrig.rig(m)  # refused before any expensive stage
+
+    fixed = mesh_from_arrays(rotated, f, path="rotated.obj", fix_orientation=True)
+    assert any("re-oriented" in s for s in fixed.report.repairs)
+    assert not any("mirroring" in s for s in fixed.report.repairs)
+    # the rotation found is a proper rotation, and undoes the one applied
+    assert np.linalg.det(fixed.rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(fixed.rotation @ ROTATIONS[rotation], np.eye(3), atol=1e-12)
+    # re-loading the fixed geometry shows it upright, and it is the upright mesh exactly
+    assert detect_orientation(fixed.vertices).ok
+    assert mesh_from_arrays(fixed.vertices, fixed.faces).report.orientation.ok
+    np.testing.assert_allclose(fixed.vertices[fixed.input_to_vertex],
+                               upright.vertices[upright.input_to_vertex], atol=1e-9)
+    # and to_input still maps into the (rotated) input file's coordinates
+    np.testing.assert_allclose(fixed.to_input(fixed.vertices[fixed.input_to_vertex]), rotated,
+                               atol=1e-9 * np.abs(v).max())
+
+
+# ------------------------------------------------------------------------------ repairs, components
+
+@pytest.mark.parametrize("relative", HALF_BODIES)
+def test_half_body_is_mirrored(relative):
+    path = shared_file(relative)
+    v = input_vertices(path)
+    assert min(abs(v[:, 0].min()), abs(v[:, 0].max())) < 0.05 * np.ptp(v[:, 0])  # it is a half body
+    m = load_mesh(path)
+    r = m.report
+    assert any("mirroring" in s for s in r.repairs), r.repairs
+    assert 1.6 <= r.n_vertices / r.n_input_vertices <= 2.0
+    assert r.n_components == 1
+    vi = m.to_input(m.vertices)
+    assert vi[:, 0].min() == pytest.approx(-vi[:, 0].max(), rel=1e-6)  # symmetric about the cut
+    assert vi[:, 0].max() == pytest.approx(np.abs(v[:, 0]).max(), rel=1e-6)
+    assert r.orientation.ok
+    # input vertices still map to welded vertices at the same place
+    np.testing.assert_allclose(m.to_input(m.vertices[m.input_to_vertex]), v, atol=1e-6 * np.ptp(v))
+    # without repair it stays a half body
+    half = load_mesh(path, repair=False)
+    assert not any("mirroring" in s for s in half.report.repairs)
+    assert half.report.n_vertices == r.n_input_vertices - half.report.n_welded
+
+
+@pytest.mark.parametrize("relative", HALF_BODIES)
+def test_mirrored_half_body_is_nearly_closed(relative):
+    """The completed bodies keep only a few edge defects; they come from the files themselves (a
+    non-manifold shoulder edge, a fin in the mirror plane, a vertex just past the plane), not from
+    the cut, which would leave a whole open loop of boundary edges."""
+    r = load_mesh(shared_file(relative)).report
+    half = load_mesh(shared_file(relative), repair=False).report
+    assert r.n_boundary_edges + r.n_nonmanifold_edges <= 10
+    assert r.n_faces >= 1.8 * half.n_faces
+
+
+def test_symmetric_full_body_is_not_mirrored():
+    for relative in LOWPOLY:
+        assert not any("mirroring" in s for s in load_mesh(shared_file(relative)).report.repairs)
+
+
+def test_soma_reports_four_components():
+    r = load_mesh(shared_file("meshes/soma/soma_base_body.obj")).report
+    assert r.n_components == 4
+    assert r.orientation.ok
+    assert not any("mirroring" in s for s in r.repairs)
+
+
+def test_report_as_dict_is_json_serialisable():
+    import json
+
+    d = load_mesh(shared_file("meshes/cesium/CesiumMan.obj")).report.as_dict()
+    back = json.loads(json.dumps(d))
+    assert back["n_components"] == 1
+    assert back["orientation"] == {"up": "+Y", "forward": "+Z", "ok": True,
+                                   "message": "upright, facing +Z"}

@@ -1,0 +1,139 @@
+"""Continuous refinement: the implicit-function-theorem gradient through `refine.solve` against finite
+differences, and the solve's effect on the energy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffrig import refine
+
+N_DIRECTIONS = 3
+EPS = 3e-3  # template units are standing heights (~1): a 0.3 % perturbation
+GRAD_TOLERANCE = 0.05  # relative error of the directional derivatives, as a vector (measured ~0.003)
+# With the default weights the medial term's kinks make the solution map only piecewise smooth; the
+# implicit gradient is then a one-sided linearisation (measured ~0.14 relative error).
+DEFAULT_WEIGHTS_TOLERANCE = 0.3
+
+
+def _relative_error(directional, fd) -> float:
+    return float(np.linalg.norm(np.asarray(directional) - fd) / np.linalg.norm(fd))
+
+
+class GradientCheck:
+    """L(template) = Σ refined joint positions · c, for a fixed random c; its jax.grad (through the
+    implicit adjoint of refine.solve) and central finite differences along random directions."""
+
+    def __init__(self, problem, **weights):
+        import jax
+        import jax.numpy as jnp
+
+        params, data = refine.build(problem.disc, problem.skeleton, problem.embedding.positions,
+                                    problem.mesh.vertices, problem.mesh.faces)
+        params = params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in weights.items()})
+        y0 = jnp.asarray(problem.embedding.positions, jnp.float32)
+        rng = np.random.default_rng(1234)
+        n = len(problem.skeleton)
+        c = jnp.asarray(rng.standard_normal((n, 3)), jnp.float32)
+
+        def loss(template):
+            x, _, _ = refine.solve(params._replace(template=template), data, y0)
+            return jnp.sum(x * c)
+
+        self.grad = np.asarray(jax.grad(loss)(params.template), np.float64)
+        self.directions = []
+        self.fd = []
+        for _ in range(N_DIRECTIONS):
+            u = rng.standard_normal((n, 3))
+            u /= np.linalg.norm(u)
+            self.directions.append(u)
+            du = jnp.asarray(EPS * u, jnp.float32)
+            self.fd.append((float(loss(params.template + du)) - float(loss(params.template - du)))
+                           / (2 * EPS))
+        self.fd = np.array(self.fd)
+
+    def directional(self, grad) -> np.ndarray:
+        return np.array([float(np.sum(grad * u)) for u in self.directions])
+
+
+@pytest.fixture(scope="module")
+def smooth_check(small_problem):
+    # The medial term (w_medial) reads a trilinearly interpolated voxel distance field: piecewise
+    # linear, and the refined joints sit on its kinks, so its derivative is not defined there. The
+    # remaining terms (proportions, symmetry, directions, anchor, centring, mirror) are smooth.
+    return GradientCheck(small_problem, w_medial=0.0)
+
+
+def test_implicit_gradient_matches_finite_differences(smooth_check):
+    chk = smooth_check
+    assert np.isfinite(chk.grad).all()
+    assert np.abs(chk.grad).max() > 0
+    directional = chk.directional(chk.grad)
+    err = _relative_error(directional, chk.fd)
+    print(f"\ngradient check (w_medial=0): jax.grad·u = {np.round(directional, 5)}, "
+          f"finite differences = {np.round(chk.fd, 5)}, relative error {err:.4f}")
+    # the refined joints do depend on the template: the check is not comparing noise with noise
+    assert np.linalg.norm(chk.fd) > 0.05
+    assert err < GRAD_TOLERANCE
+
+
+@pytest.fixture(scope="module")
+def default_check(small_problem):
+    return GradientCheck(small_problem)
+
+
+def test_implicit_gradient_with_default_weights(default_check):
+    chk = default_check
+    directional = chk.directional(chk.grad)
+    err = _relative_error(directional, chk.fd)
+    print(f"\ngradient check (default weights): jax.grad·u = {np.round(directional, 5)}, "
+          f"finite differences = {np.round(chk.fd, 5)}, relative error {err:.4f}")
+    assert np.isfinite(chk.grad).all()
+    assert np.linalg.norm(chk.fd) > 0.05
+    assert err < DEFAULT_WEIGHTS_TOLERANCE
+
+
+def test_gradient_check_can_fail(smooth_check):
+    """The comparison above rejects wrong gradients: zero, negated, or only half of it."""
+    chk = smooth_check
+    half = chk.grad.copy()
+    half[: len(half) // 2] = 0
+    for wrong in (np.zeros_like(chk.grad), -chk.grad, 2 * chk.grad, half):
+        assert _relative_error(chk.directional(wrong), chk.fd) > max(3 * GRAD_TOLERANCE,
+                                                                     DEFAULT_WEIGHTS_TOLERANCE)
+
+
+@pytest.fixture(scope="module")
+def refined(small_problem):
+    p = small_problem
+    return refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
+
+
+def test_refinement_does_not_increase_energy(refined):
+    assert np.isfinite(refined.energy_before) and np.isfinite(refined.energy_after)
+    print(f"\nenergy {refined.energy_before:.4f} -> {refined.energy_after:.4f} in {refined.steps} steps")
+    assert refined.energy_after <= refined.energy_before
+    assert refined.steps > 0
+
+
+def test_refinement_keeps_leaves_and_stays_inside(refined, small_problem):
+    p = small_problem
+    sk = p.skeleton
+    kids = sk.children
+    x = refined.positions
+    assert x.shape == (len(sk), 3) and np.isfinite(x).all()
+    h = p.disc.grid.spacing
+    depth = p.disc.grid.depth_at(x)
+    for j, n in enumerate(sk.names):
+        if not kids[j]:  # leaves (surface tips) are held fixed
+            np.testing.assert_allclose(x[j], p.embedding.positions[j], atol=1e-6, err_msg=n)
+        else:
+            assert depth[j] > -h, n
+    # refinement adjusts the embedding; it does not throw it away
+    assert np.abs(x - p.embedding.positions).max() < 0.1
+
+
+def test_pipeline_refinement_diagnostics(small_rig):
+    r = small_rig.diagnostics["refinement"]
+    assert r["energy_after"] <= r["energy_before"]
+    assert r["steps"] > 0
