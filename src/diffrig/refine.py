@@ -137,22 +137,61 @@ def energy(y, args):
     return 0.5 * (r ** 2).sum()
 
 
-def centring(x, data):
-    """Residuals (x_j − c_j(x)) / 0.01: each chain joint sits at the centre of the mesh's cross-section
-    through it, perpendicular to the chain (a soft, area-weighted slab of surface around the joint)."""
+def _section_offset(xp, xj, xc, surface, radius):
+    """(x_j − c_j) / 0.01 for one joint from its parent, itself and its child: c_j is the centre of
+    the mesh's cross-section through x_j perpendicular to the chain (a soft slab of surface samples)."""
     import jax.numpy as jnp
 
-    parent = jnp.maximum(data.bones_parent_of, 0)
-    u_in = x - x[parent]
-    u_out = x[data.first_child] - x
-    unit = lambda v: v / jnp.sqrt((v ** 2).sum(-1, keepdims=True) + 1e-12)
-    t = unit(unit(u_in) + unit(u_out))
-    rel = data.surface - x[:, None, :]  # (n, k, 3)
-    along = (rel * t[:, None, :]).sum(-1)
+    unit = lambda v: v / jnp.sqrt((v ** 2).sum(-1) + 1e-12)
+    t = unit(unit(xj - xp) + unit(xc - xj))
+    rel = surface - xj  # (k, 3)
+    along = rel @ t
     radial2 = (rel ** 2).sum(-1) - along ** 2
-    w = jnp.exp(-(along / SLAB) ** 2 - radial2 / data.centre_radius[:, None] ** 2)
-    c = (w[..., None] * data.surface).sum(1) / (w.sum(1)[:, None] + 1e-20)
-    return data.centre_mask[:, None] * (x - c) / 0.01
+    # clamp the exponent: underflow to subnormal floats makes CPU arithmetic ~20× slower
+    w = jnp.exp(-jnp.minimum((along / SLAB) ** 2 + radial2 / radius ** 2, 25.0))
+    c = (w[:, None] * surface).sum(0) / (w.sum() + 1e-20)
+    return (xj - c) / 0.01
+
+
+def _make_sections():
+    """`sections(x, parent, child, surface, radius)` → (n, 3), with a JVP that uses each joint's
+    local 3×9 Jacobian: a joint's term depends on three joints only, so forward-mode Jacobians
+    (Levenberg–Marquardt) cost 9 tangents per joint instead of one per unknown."""
+    import jax
+
+    local = jax.vmap(_section_offset)
+    local_jac = jax.vmap(jax.jacfwd(_section_offset, argnums=(0, 1, 2)))
+
+    @jax.custom_jvp
+    def sections(x, parent, child, surface, radius):
+        return local(x[parent], x, x[child], surface, radius)
+
+    @sections.defjvp
+    def _jvp(primals, tangents):
+        x, parent, child, surface, radius = primals
+        dx = tangents[0]
+        out = sections(x, parent, child, surface, radius)
+        jp, jj, jc = local_jac(x[parent], x, x[child], surface, radius)
+        dout = (jp @ dx[parent][..., None] + jj @ dx[..., None] + jc @ dx[child][..., None])[..., 0]
+        return out, dout
+
+    return sections
+
+
+_SECTIONS = None
+
+
+def centring(x, data):
+    """Residuals (x_j − c_j(x)) / 0.01: each chain joint sits at the centre of the mesh's cross-section
+    through it, perpendicular to the chain (see `_section_offset`)."""
+    import jax.numpy as jnp
+
+    global _SECTIONS
+    if _SECTIONS is None:
+        _SECTIONS = _make_sections()
+    parent = jnp.maximum(data.bones_parent_of, 0)
+    return data.centre_mask[:, None] * _SECTIONS(x, parent, data.first_child, data.surface,
+                                                 data.centre_radius)
 
 
 @dataclass(frozen=True)
