@@ -320,54 +320,44 @@ def _solve_impl(params, data, y0, max_steps, rtol, atol):
     import optimistix as optx
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    sol = optx.least_squares(residuals, solver, y0[data.free_index], args=(params, data), max_steps=max_steps,
-                             throw=False, adjoint=optx.ImplicitAdjoint())
-    import jax.numpy as jnp
-
+    sol = optx.least_squares(residuals, solver, y0[data.free_index], args=(params, data),
+                             max_steps=max_steps, throw=False, adjoint=optx.ImplicitAdjoint())
     x = data.anchor.at[data.free_index].set(sol.value)
     return x, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
-def _make_jit():
-    import jax
+def _solve_with_energies(params, data, y0, max_steps):
+    """One compiled program for `refine`: the solve and the energies before and after it."""
+    x, steps, ok = _solve_impl(params, data, y0, max_steps, 1e-4, 1e-5)
+    e0 = energy(y0[data.free_index], (params, data))
+    e1 = energy(x[data.free_index], (params, data))
+    return x, steps, ok, e0, e1
 
-    return jax.jit(_solve_impl, static_argnames=("max_steps", "rtol", "atol"))
+
+_JIT: dict = {}
 
 
-_JIT = None
+def _jitted(fn):
+    if fn not in _JIT:
+        import jax
+
+        statics = ("max_steps", "rtol", "atol") if fn is _solve_impl else ("max_steps",)
+        _JIT[fn] = jax.jit(fn, static_argnames=statics)
+    return _JIT[fn]
 
 
 def _solve_jit(params, data, y0, max_steps, rtol, atol):
-    global _JIT
-    if _JIT is None:
-        _JIT = _make_jit()
-    return _JIT(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
+    return _jitted(_solve_impl)(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
 def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
            faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100) -> Refinement:
     """Refine the discrete embedding's joint positions (normalised frame)."""
-    import jax
     import jax.numpy as jnp
 
     p0, data = build(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
     y0 = jnp.asarray(initial, jnp.float32)
-    e0 = float(_energy_jit()(y0[data.free_index], (params, data)))
-    x, steps, ok = solve(params, data, y0, max_steps)
-    e1 = float(_energy_jit()(x[data.free_index], (params, data)))
-    jax.block_until_ready(x)
-    return Refinement(positions=np.asarray(x, np.float64), energy_before=e0, energy_after=e1,
-                      steps=int(steps), success=bool(ok))
-
-
-_EJIT = None
-
-
-def _energy_jit():
-    global _EJIT
-    if _EJIT is None:
-        import jax
-
-        _EJIT = jax.jit(energy)
-    return _EJIT
+    x, steps, ok, e0, e1 = _jitted(_solve_with_energies)(params, data, y0, max_steps=max_steps)
+    return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
+                      energy_after=float(e1), steps=int(steps), success=bool(ok))
