@@ -1,34 +1,41 @@
-"""Continuous refinement stage: a jitted JAX energy over joint positions, solved with optimistix.
+"""Continuous refinement stage: a jitted JAX least-squares energy over joint positions, solved with
+optimistix (Levenberg–Marquardt).
 
-Baran & Popović 2007, §3.4, re-written as a smooth objective. Summed over bones, with `s` samples
-along each bone:
+Baran & Popović 2007, §3.4, re-written as residuals `residuals(y, args)`; the energy is half their
+squared norm (`energy(y, args)`). Summed over bones (10 samples each) and joints:
 
-- medial: Pinocchio's term, min(distance to the medial surface, 0.001 + max(0, 0.05 − depth))², so a
-  bone must run near the medial surface unless it is deep inside (torso), counted above 0.003²;
+- medial: distance of the bone samples to the medial surface (a distance field on the grid, read by
+  trilinear interpolation), plus a stiff penalty on samples that leave the mesh;
 - proportions: within each chain of the reduced skeleton, each bone's share of the chain's length is
   the template's share (scale-free, so any body size works);
-- symmetry: mirrored bones have equal lengths (Pinocchio's symmetric-pair term, as a squared log ratio);
-- direction: 1 − cos(bone, template bone), weak (it only breaks ties: the pose may differ);
-- anchor: the reduced joints stay near the discrete embedding (a weak quadratic);
-- centring: chain joints sit at the centre of the mesh's cross-section through them;
-- mirror: mirrored joints are reflections of each other across the sagittal plane and central
-  joints lie on it (rest poses are symmetric; set w_mirror = 0 for an asymmetric pose).
+- symmetry: mirrored bones have equal lengths (Pinocchio's symmetric-pair term, as a log ratio);
+- direction: the unit bone minus the unit template bone, strong for pose-invariant bones (spine,
+  girdle, feet), weak for limbs (the pose may differ);
+- anchor: the reduced joints stay near the discrete embedding;
+- centring: each chain joint sits at the centre of the mesh's cross-section through it, perpendicular
+  to the chain (a soft slab of surface samples);
+- mirror: mirrored joints are reflections of each other across the sagittal plane and central joints
+  lie on it (rest poses are symmetric; set w_mirror = 0 for an asymmetric pose).
 
-Leaf joints (tips on the surface) are held fixed; every other joint moves. `refine` solves it as least squares with Levenberg–Marquardt;
-because the solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined
-joints with respect to `RefineParams` (template proportions and directions, term weights) is the
-implicit-function-theorem gradient.
+Leaf joints (tips on the surface) are held fixed; the unknowns `y` are the other joints. Because the
+solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined joints with
+respect to `RefineParams` (template positions, term weights) is the implicit-function-theorem
+gradient. The medial field is only piecewise smooth (trilinear), so that gradient is exact for the
+smooth terms and approximate across the field's cell faces.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from .discretize import Discretization
 from .skeleton import Skeleton, reduce
+
+if TYPE_CHECKING:  # annotations only: jax is imported lazily
+    import jax
 
 
 class RefineParams(NamedTuple):
@@ -72,7 +79,6 @@ DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=100.0, w_symmetry=0.5, w_dir
                        w_anchor=1.0, w_centre=1.0, w_mirror=0.3)
 SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
 N_SAMPLES = 10
-MEDIAL_DEPTH = 0.065  # bones deeper than this (torso) are not pulled to the medial surface
 LIMB_DIRECTION = 0.02  # direction weight of limb bones relative to torso bones
 NEIGHBOURS = 384  # surface samples per joint for the cross-section term
 FIELD_SIDE = 136  # grid resolution 128 + margins (discretize.depth_grid)
