@@ -6,12 +6,12 @@ discretization so that a weighted sum of 9 penalty terms is minimal. The search 
 embeddings (joints placed in the reduced order), keyed by a lower bound: the accumulated penalty plus,
 for every unplaced joint whose parent is placed, its cheapest candidate's parent-only terms.
 
-Changes against Pinocchio, each aimed at one of its known failures:
-- the sphere graph only joins spheres whose segment stays inside (discretize.sphere_graph), so two legs
-  that touch, or a dress between them, do not merge the legs' paths ("legs cross");
-- leaf joints must lie on extremity spheres *and* the sibling-orientation term uses the template's
-  left/right sides, so a ponytail or hair strand hanging to one side cannot take an arm's place;
-- a leaf is placed at the far end of its extremity (the surface tip), not at the sphere centre.
+Changes against Pinocchio:
+- the sphere graph only joins spheres whose segment stays inside (discretize.sphere_graph), so two
+  legs that touch do not merge their paths through the air between them;
+- extremities are local maxima of the geodesic distance from the torso's sphere;
+- a leaf is placed at its extremity's surface tip, not at the sphere centre;
+- shapes without two separate, thin legs are refused as not humanoid (`humanoid_problem`).
 
 All penalties are computed for all candidates of a joint at once (vectorised over spheres).
 """
@@ -380,10 +380,10 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
 def humanoid_problem(prob: "_Problem", placed) -> str | None:
     """Why an embedding is not a plausible limbed figure, or None.
 
-    A box or a blob admits a cheap embedding too; what it lacks are limbs. Each foot must end a leg
-    thinner than the root's sphere (median sphere radius along the outer half of the
-    path ≤ LIMB_RADIUS_RATIO × root radius), and the feet must be on separate legs: joined only through the body (graph distance
-    ≥ 1.5 × straight distance).
+    A box or a blob admits a cheap embedding too; what it lacks are legs. Each foot must end a leg
+    thinner than the root's sphere (median sphere radius along the outer half of its path ≤
+    LIMB_RADIUS_RATIO × the root's radius), and the feet must be on separate legs, joined only
+    through the body (graph distance ≥ 1.5 × straight distance).
     """
     d, red, sk = prob.d, prob.red, prob.sk
     r_root = d.radii[placed[0]]
