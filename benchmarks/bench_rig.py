@@ -15,10 +15,10 @@ For each mesh:
   is the peak of a warmed process rigging the mesh again. The parent also records the worker's whole
   life ru_maxrss from os.wait4 (per child, unlike RUSAGE_CHILDREN, which is a maximum over all children).
 - cold CLI: wall time of `diffrig rig MESH -o TMPDIR` as a subprocess, with its ru_maxrss from
-  os.wait4. The CLI uses the persistent JAX compilation cache (~/.cache/diffrig/jax or
-  $DIFFRIG_JAX_CACHE); one untimed priming run comes first (its time is kept as `first_run_s`,
-  and whether it added cache entries says if the cache was cold for this mesh), then `--runs`
-  timed runs with the cache warm: their median is the "cold CLI" time (new process, warm cache).
+  os.wait4: first one run with an empty private compilation cache (a first-ever start), then
+  `--runs` runs with the persistent cache the CLI normally uses (~/.cache/diffrig/jax or
+  $DIFFRIG_JAX_CACHE), whose median is the "cold CLI" time; a run that added cache entries found
+  the cache cold, and the tables say so.
 - status: "ok", or the error message (exit status 2 with a message is a valid outcome).
 - Pinocchio's recorded wall time and peak RSS (../shared/baselines/pinocchio/results.json), with
   the ratios ours / Pinocchio.
@@ -139,14 +139,16 @@ def worker(mesh_path: str, runs: int) -> dict:
     out["first_call_timings_s"] = dict(r.timings_s)
     out["peak_rss_first_mb"] = _vm_hwm_mb()
     reset = _reset_hwm()
-    walls, stages = [], []
+    walls, cpus, stages = [], [], []
     for _ in range(runs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = diffrig.rig(mesh_path)
         walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)  # all threads: > wall when XLA uses both cores
         stages.append(dict(r.timings_s))
     out["peak_rss_warm_mb"] = _vm_hwm_mb() if reset else None
     out["run_wall_s"] = walls
+    out["run_cpu_s"] = cpus
     out["run_timings_s"] = stages
     inp = r.mesh.to_input(r.mesh.vertices)
     rep = r.mesh.report
@@ -164,17 +166,23 @@ def worker(mesh_path: str, runs: int) -> dict:
     return out
 
 
-def joints_outside(r) -> list[str]:
-    """Non-leaf joints that lie outside the (welded) mesh: generalised winding number below 0.5."""
+def joints_outside(r) -> list:
+    """Non-leaf joints that lie outside the (welded) mesh (generalised winding number below 0.5), as
+    [name, distance to the surface in % of the mesh height]."""
     import igl
     import numpy as np
 
     kids = r.skeleton.children
     inner = [j for j in range(len(r.skeleton)) if kids[j]]
-    w = igl.fast_winding_number(np.ascontiguousarray(r.mesh.vertices, np.float64),
-                                np.ascontiguousarray(r.mesh.faces, np.int64),
-                                np.ascontiguousarray(r.normalised[inner], np.float64))
-    return [r.skeleton.names[j] for j, wj in zip(inner, w) if wj < 0.5]
+    v = np.ascontiguousarray(r.mesh.vertices, np.float64)
+    f = np.ascontiguousarray(r.mesh.faces, np.int64)
+    p = np.ascontiguousarray(r.normalised[inner], np.float64)
+    w = igl.fast_winding_number(v, f, p)
+    out = [k for k in range(len(inner)) if w[k] < 0.5]
+    if not out:
+        return []
+    d2, _, _ = igl.point_mesh_squared_distance(p[out], v, f)
+    return [[r.skeleton.names[inner[k]], float(np.sqrt(d) / r.mesh.height * 100)] for k, d in zip(out, d2)]
 
 
 # ------------------------------------------------------------------------------------ subprocesses
@@ -219,6 +227,7 @@ def bench_warm(mesh: Path, runs: int) -> dict:
     out["worker_wall_s"] = res["wall_s"]
     if out.get("run_wall_s"):
         out["median_wall_s"] = statistics.median(out["run_wall_s"])
+        out["median_cpu_s"] = statistics.median(out["run_cpu_s"])
         out["median_timings_s"] = {k: statistics.median(t[k] for t in out["run_timings_s"])
                                    for k in out["run_timings_s"][0]}
     return out
@@ -241,29 +250,32 @@ def _count_files(d: Path) -> int:
 
 
 def bench_cli(mesh: Path, runs: int) -> dict:
+    """One CLI run with an empty, private compilation cache (a first-ever start: it compiles), then
+    `runs` timed runs with the user's persistent cache."""
     cache = _cache_dir()
     out: dict = {"command": " ".join(_cli_command() + ["rig", "MESH", "-o", "TMPDIR"]), "cache_dir": str(cache)}
     timed = []
     with tempfile.TemporaryDirectory(prefix="diffrig-bench-") as tmp:
-        for i in range(runs + 1):
+        env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+        env["DIFFRIG_JAX_CACHE"] = os.path.join(tmp, "empty-cache")
+        res = run_child(_cli_command() + ["rig", str(mesh), "-o", os.path.join(tmp, "empty")], env=env)
+        out["empty_cache_run"] = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"],
+                                  "cache_entries_written": _count_files(Path(env["DIFFRIG_JAX_CACHE"]))}
+        for i in range(runs):
             before = _count_files(cache)
             res = run_child(_cli_command() + ["rig", str(mesh), "-o", os.path.join(tmp, f"run{i}")])
-            added = _count_files(cache) - before
             rec = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"],
-                   "cache_entries_before": before, "cache_entries_added": added}
+                   "cache_entries_before": before, "cache_entries_added": _count_files(cache) - before}
             if res["rc"] != 0:
                 rec["error"] = (res["stderr"].strip().splitlines() or [""])[-1][:300]
-            if i == 0:
-                out["first_run"] = rec  # priming run
-            else:
-                timed.append(rec)
+            timed.append(rec)
     out["runs"] = timed
     out["median_wall_s"] = statistics.median(r["wall_s"] for r in timed)
     out["peak_rss_mb"] = max(r["maxrss_mb"] for r in timed)
     out["rc"] = timed[-1]["rc"]
     out["error"] = timed[-1].get("error")
-    out["cache_warm_for_first_run"] = out["first_run"]["cache_entries_added"] == 0
-    out["cache_warm_for_timed_runs"] = all(r["cache_entries_added"] == 0 for r in timed)
+    # a run that added entries compiled something: the cache was cold for it
+    out["cache_warm"] = [r["cache_entries_added"] == 0 for r in timed]
     return out
 
 
@@ -343,7 +355,7 @@ def sanity(warm: dict) -> list[str]:
         for a, b in zip(ch, ch[1:]):
             if not j[a][1] < j[b][1]:
                 bad.append(f"{a} not below {b}")
-    bad += [f"{n} outside the mesh" for n in warm.get("outside", [])]
+    bad += [f"{n} outside the mesh by {d:.2f} % of the height" for n, d in warm.get("outside", [])]
     feet = [n for n in ("left_toe_end", "right_toe_end", "left_ankle", "right_ankle") if n in j]
     if feet and min(j[n][1] for n in feet) - warm["y_min"] > 0.1 * warm["y_extent"]:
         bad.append("feet more than 10% of the height above the mesh bottom")
@@ -403,19 +415,20 @@ def _short_status(s: str) -> str:
 
 
 def timings_table(res: dict) -> str:
-    rows = ["| mesh | verts | status | warm total s | load | discretize | embed | refine | first call s "
-            "| cold CLI s | CLI 1st run s | peak MB (1 rig / warm) | CLI peak MB | Pinocchio s | Pinocchio MB "
+    rows = ["| mesh | verts | status | warm total s | warm CPU s | load | discretize | embed | refine | first call s "
+            "| cold CLI s | CLI empty cache s | peak MB (1 rig / warm) | CLI peak MB | Pinocchio s | Pinocchio MB "
             "| warm/P | cold/P |",
-            "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, m in res["meshes"].items():
         w, c, p = m["warm"], m.get("cli") or {}, m["pinocchio"]
         mt = w.get("median_timings_s", {})
-        fr = c.get("first_run") or {}
-        first_cli = None if not fr else f"{fr['wall_s']:.2f}" + ("" if c.get("cache_warm_for_first_run") else "*")
+        er = c.get("empty_cache_run") or {}
+        cold = c.get("cache_warm") or []
+        cli = _f(c.get("median_wall_s")) + ("" if all(cold) else f" ({sum(not w for w in cold)} compiled)")
         rows.append("| " + " | ".join([
             name, str(w.get("n_input_vertices", "–")), _short_status(m["status"]),
-            _f(mt.get("total")), _f(mt.get("load")), _f(mt.get("discretize")), _f(mt.get("embed")),
-            _f(mt.get("refine")), _f(w.get("first_call_s")), _f(c.get("median_wall_s")), first_cli or "–",
+            _f(mt.get("total")), _f(w.get("median_cpu_s")), _f(mt.get("load")), _f(mt.get("discretize")), _f(mt.get("embed")),
+            _f(mt.get("refine")), _f(w.get("first_call_s")), cli if c else "–", _f(er.get("wall_s")),
             f"{_f(w.get('peak_rss_first_mb'), 0)} / {_f(w.get('peak_rss_warm_mb'), 0)}",
             _f(c.get("peak_rss_mb"), 0), _f(p.get("wall_s")), _f(p.get("peak_rss_mb"), 0),
             _f(m.get("ratio_warm_pinocchio")), _f(m.get("ratio_cold_pinocchio"))]) + " |")
@@ -479,11 +492,12 @@ def render_markdown(res: dict) -> tuple[str, str, str]:
     timings = (
         timings_table(res) + "\n\n"
         f"Warm: median of {res['runs']} `diffrig.rig` calls in a process that has already rigged the mesh once "
-        "(stage columns are medians of `Rig.timings_s`); first call: the compiling call in a fresh process "
+        "(stage columns are medians of `Rig.timings_s`; warm CPU: median process CPU time of those calls, all threads, which shows when the wall time was inflated by other load on the machine); first call: the compiling call in a fresh process "
         "(library default, no persistent cache). Cold CLI: median wall time of "
-        f"{res['runs']} `diffrig rig MESH -o DIR` processes with the persistent JAX cache warm "
-        "(after one priming run; CLI 1st run is that priming run, * = it compiled, i.e. the cache was cold "
-        "for that mesh). Peak MB: VmHWM of a fresh process that imports diffrig and rigs once / of the "
+        f"{res['runs']} `diffrig rig MESH -o DIR` processes using the persistent JAX compilation cache "
+        f"({_cache_dir()}; \"(k compiled)\" marks runs that added cache entries, i.e. found the cache cold; "
+        "no mark: the cache was warm for every run). CLI empty cache: one such process with an empty, "
+        "private cache (a first-ever start, which compiles). Peak MB: VmHWM of a fresh process that imports diffrig and rigs once / of the "
         "warmed process over the timed runs (high-water mark reset in between); CLI peak: ru_maxrss of the "
         "CLI process. Pinocchio: its recorded `AttachWeights` process (includes bone-heat skinning, which "
         "diffrig does not compute; measured single-threaded on another 2-core machine).")
@@ -605,7 +619,7 @@ def main(argv=None) -> int:
             order = [m[0] for m in MESHES]
             old["meshes"] = {n: merged[n] for n in sorted(merged, key=lambda n: order.index(n) if n in order else 99)}
             old.setdefault("reruns", []).append({"meshes": list(res["meshes"]), "started": res["started"],
-                                                 "machine": res["machine"]})
+                                                 "elapsed_s": res["elapsed_s"], "machine": res["machine"]})
             old["machine"]["loadavg_end"] = res["machine"]["loadavg_end"]
             res = old
         else:
@@ -614,7 +628,7 @@ def main(argv=None) -> int:
     (out / "rig.json.tmp").write_text(json.dumps(res, indent=1))
     os.replace(out / "rig.json.tmp", out / "rig.json")
     timings, acc = write_markdown(res, out / "rig.md")
-    print(f"wrote {out / 'rig.json'} and {out / 'rig.md'} ({res['elapsed_s']:.0f} s)")
+    print(f"wrote {out / 'rig.json'} and {out / 'rig.md'} ({time.perf_counter() - t0:.0f} s)")
     if res["summary"]:
         print(res["summary"])
     if args.readme:

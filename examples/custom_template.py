@@ -1,8 +1,8 @@
 #!/usr/bin/env python
-"""Rig a mesh with a custom skeleton template: a 16-joint humanoid (no spine, clavicle,
-wrist, ankle or toe joints).
+"""Rig a mesh with a custom skeleton template: an 18-joint humanoid (no spine, head, clavicle, wrist
+or toe joints; the default template has 26).
 
-    python examples/custom_template.py [MESH] [-o simple16.json] [--png rig.png]
+    python examples/custom_template.py [MESH] [-o simple18.json] [--png rig.png]
 
 The template is written as a plain dictionary (`Skeleton.from_dict` format): joint names with their
 parents and rest positions in units of standing height (feet at y = 0, head top at y = 1, A-pose,
@@ -10,7 +10,7 @@ facing +Z, the character's left at +X), the joints that should be lowest ("feet"
 may only sit on the largest spheres ("fat"). Mirrored pairs come from the left_/right_ prefixes.
 The JSON file it writes works with the command line too:
 
-    diffrig rig MESH -o OUTDIR --template simple16.json
+    diffrig rig MESH -o OUTDIR --template simple18.json
 """
 
 from __future__ import annotations
@@ -31,17 +31,18 @@ LEFT = [
     ("hand_end", "elbow", (0.388, 0.481, 0.010)),  # forearm and hand as one bone
     ("hip", "hips", (0.065, 0.515, 0.000)),
     ("knee", "hip", (0.080, 0.285, 0.010)),
-    ("foot_end", "knee", (0.090, 0.010, 0.040)),  # shin to the sole: no ankle or toe joint
+    ("ankle", "knee", (0.090, 0.039, -0.015)),
+    ("foot_end", "ankle", (0.098, 0.005, 0.130)),  # one foot bone to the toe tip: no toe joint
 ]
 CENTRE = [
     ("hips", None, (0.0, 0.540, 0.000)),
     ("chest", "hips", (0.0, 0.740, -0.005)),  # branch point of neck and arms
     ("neck", "chest", (0.0, 0.845, -0.005)),
-    ("head_end", "neck", (0.0, 1.000, 0.000)),
+    ("head_end", "neck", (0.0, 1.000, 0.000)),  # one neck-to-head-top bone: no head joint
 ]
 
 
-def simple16() -> dict:
+def simple18() -> dict:
     joints = [{"name": n, "parent": p, "position": list(x)} for n, p, x in CENTRE]
     for side, sx in (("left_", 1.0), ("right_", -1.0)):
         for n, p, (x, y, z) in LEFT:
@@ -66,13 +67,13 @@ def check_structure(sk) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mesh", nargs="?", help="mesh file (default: the demo mesh)")
-    ap.add_argument("-o", "--out", default="simple16.json", help="where to write the template JSON")
+    ap.add_argument("-o", "--out", default="simple18.json", help="where to write the template JSON")
     ap.add_argument("--png", help="also draw the rig (as examples/rig_and_plot.py does)")
     args = ap.parse_args(argv)
 
     import diffrig
 
-    template = diffrig.Skeleton.from_dict(simple16())
+    template = diffrig.Skeleton.from_dict(simple18())
     problems = check_structure(template)
     if problems:
         print("custom_template: " + "; ".join(problems), file=sys.stderr)
@@ -101,7 +102,7 @@ def main(argv=None) -> int:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from rig_and_plot import plot_rig
 
-        plot_rig(r, Path(args.png), f"{mesh.name} (custom 16-joint template)")
+        plot_rig(r, Path(args.png), f"{mesh.name} (custom {len(template)}-joint template)")
         print(f"drew {args.png}")
     print(f"\nwrote {args.out}; use it with: diffrig rig {mesh} -o OUTDIR --template {args.out}")
     return 0
