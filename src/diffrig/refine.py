@@ -242,11 +242,11 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     f32 = jnp.float32
     near = surface_neighbourhoods(vertices, faces, initial)
     first_child = np.array([kids[j][0] if kids[j] else j for j in range(len(sk))])
-    dir_weight, first_of_side_chain = _bone_roles(sk, red, bones)
+    dir_weight, no_section = _bone_roles(sk, red, bones)
     # chain-interior joints (one parent, one child) are centred in their cross-section, except the
-    # first joint of a side chain (hip, clavicle): it sits inside the torso, where no section is
+    # joints that are not at a limb's cross-section centre (see _bone_roles)
     centre_mask = np.array([1.0 if (sk.parents[j] >= 0 and len(kids[j]) == 1
-                                    and j not in first_of_side_chain) else 0.0
+                                    and j not in no_section) else 0.0
                             for j in range(len(sk))])
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     data = RefineData(
@@ -271,10 +271,14 @@ def _bone_roles(sk: Skeleton, red, bones: np.ndarray):
     Pose-invariant: bones of the central chains (spine, neck: chains without a mirror), the first bone
     of every chain (the girdle: hips → hip joint, chest → clavicle) and bones the template holds
     within 45° of horizontal (clavicle → shoulder, the feet). Limb bones (arms, legs) follow the pose.
+
+    Also returns the joints that are not centred in a cross-section: the first joint of a side chain
+    (hip, clavicle: inside the torso) and both ends of a flat side-chain bone, where a limb turns
+    rather than runs (shoulder = humerus head, ankle, toe): there the section's centre is biased.
     """
     mirror = sk.mirror_of()
     w = np.full(len(bones), LIMB_DIRECTION)
-    first_of_side = set()
+    no_section = set()
     child_bone = {int(c): i for i, (_, c) in enumerate(bones)}
     for chain in red.chains[1:]:
         central = mirror[chain[-1]] == chain[-1]
@@ -284,9 +288,11 @@ def _bone_roles(sk: Skeleton, red, bones: np.ndarray):
             flat = abs(v[1]) < 0.7 * np.linalg.norm(v)
             if central or pos == 0 or flat:
                 w[i] = 1.0
+            if not central and flat:
+                no_section.update((j, sk.parents[j]))
         if not central and len(chain) > 2:
-            first_of_side.add(chain[1])
-    return w, first_of_side
+            no_section.add(chain[1])
+    return w, no_section
 
 
 def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: int = NEIGHBOURS,
