@@ -37,7 +37,9 @@ class GradientCheck:
         c = jnp.asarray(rng.standard_normal((n, 3)), jnp.float32)
 
         def loss(template):
-            x, _, _ = refine.solve(params._replace(template=template), data, y0)
+            # converge tightly: finite differences divide the solver's tolerance by EPS
+            x, _, _ = refine.solve(params._replace(template=template), data, y0, max_steps=400,
+                                   rtol=1e-7, atol=1e-8)
             return jnp.sum(x * c)
 
         self.grad = np.asarray(jax.grad(loss)(params.template), np.float64)
@@ -60,8 +62,10 @@ class GradientCheck:
 def smooth_check(small_problem):
     # The medial term (w_medial) reads a trilinearly interpolated voxel distance field: piecewise
     # linear, and the refined joints sit on its kinks, so its derivative is not defined there. The
-    # remaining terms (proportions, symmetry, directions, anchor, centring, mirror) are smooth.
-    return GradientCheck(small_problem, w_medial=0.0)
+    # remaining terms (proportions, symmetry, directions, anchor, centring, mirror) are smooth. A
+    # stiffer anchor keeps the joints without a cross-section term well conditioned, so that central
+    # differences of the re-solved joints are not dominated by the solver's tolerance.
+    return GradientCheck(small_problem, w_medial=0.0, w_anchor=10.0)
 
 
 def test_implicit_gradient_matches_finite_differences(smooth_check):

@@ -79,6 +79,7 @@ DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=100.0, w_symmetry=0.5, w_dir
                        w_anchor=1.0, w_centre=1.0, w_mirror=0.3)
 SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
 N_SAMPLES = 10
+SECTIONLESS_ANCHOR = 0.1  # anchor weight of joints without a cross-section term
 LIMB_DIRECTION = 0.02  # direction weight of limb bones relative to torso bones
 NEIGHBOURS = 384  # surface samples per joint for the cross-section term
 FIELD_SIDE = 136  # grid resolution 128 + margins (discretize.depth_grid)
@@ -248,6 +249,9 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     centre_mask = np.array([1.0 if (sk.parents[j] >= 0 and len(kids[j]) == 1
                                     and j not in no_section) else 0.0
                             for j in range(len(sk))])
+    # the joints without a section term are held (weakly) by their discrete position too, so that
+    # the energy has no flat directions (a well-posed solve and implicit gradient)
+    anchor_mask = np.maximum(anchor_mask, SECTIONLESS_ANCHOR * free * (1.0 - centre_mask))
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     data = RefineData(
         depth=jnp.asarray(depth, f32), medial_dist=jnp.asarray(medial_dist, f32),
