@@ -13,10 +13,9 @@ from conftest import input_vertices, shared_file
 
 GT_MESH = "meshes/makehuman/mh_female_child/mh_female_child.obj"
 GT_RIG = "meshes/makehuman/mh_female_child/mh_female_child_cmu_mb_rig.txt"
-# Landmark mean error, % of the mesh height. Measured 2.43 % when this test was written (at d4c2258;
-# 4.18 % at 987bef3); bound = 1.3 x that, capped at 6 %. The algorithm is being tuned: tighten as it
-# improves.
-MEASURED_MEAN_ERROR_PCT = 2.43
+# Landmark mean error, % of the mesh height. Measured 1.95 % (2.43 % at d4c2258, 4.18 % at 987bef3;
+# Pinocchio: 1.92 % on this mesh); bound = 1.3 x the measurement, capped at 6 %. Tighten as it improves.
+MEASURED_MEAN_ERROR_PCT = 1.95
 MEAN_ERROR_BOUND_PCT = min(6.0, round(1.3 * MEASURED_MEAN_ERROR_PCT, 1))
 
 
