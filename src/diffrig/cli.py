@@ -70,8 +70,11 @@ def cmd_rig(args) -> int:
     if args.template:
         try:
             template = Skeleton.load(args.template)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            return _fail(f"{args.template}: bad template ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})")
+        except KeyError as exc:
+            return _fail(f"{args.template}: bad template (missing key {exc})")
+        except (OSError, ValueError, TypeError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            return _fail(f"{args.template}: bad template ({first})")
     update, status = _progress()
     try:
         result = rig(args.mesh, template, fix_orientation=args.fix_orientation,
