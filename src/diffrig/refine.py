@@ -71,7 +71,7 @@ class RefineData(NamedTuple):
     first_child: "jax.Array"  # (n,) a child of each joint (itself for leaves)
     sym_joints: "jax.Array"  # (p, 2) mirrored joint pairs (left, right)
     central: "jax.Array"  # (n,) 1 for joints without a mirror partner
-    dir_weight: "jax.Array"  # (b,) 1 for pose-invariant (torso, girdle, foot) bones, LIMB_DIRECTION for limbs
+    dir_weight: "jax.Array"  # (b,) 1 for pose-invariant bones (torso, girdle, feet), else LIMB_DIRECTION
     bones_parent_of: "jax.Array"  # (n,) parent of each joint (-1 for the root)
 
 
@@ -264,7 +264,8 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
         centre_mask=jnp.asarray(centre_mask, f32), centre_radius=jnp.asarray(radius, f32),
         sym_joints=jnp.asarray(np.array(sk.symmetric, int).reshape(-1, 2)),
         central=jnp.asarray((sk.mirror_of() == np.arange(len(sk))).astype(np.float32)),
-        first_child=jnp.asarray(first_child), dir_weight=jnp.asarray(dir_weight, f32), bones_parent_of=jnp.asarray(np.array(sk.parents)))
+        first_child=jnp.asarray(first_child), dir_weight=jnp.asarray(dir_weight, f32),
+        bones_parent_of=jnp.asarray(np.array(sk.parents)))
     params = default_params(sk)
     return params, data
 
