@@ -165,11 +165,15 @@ def medial_samples(grid: Grid, inside: np.ndarray, dirs: np.ndarray, min_depth: 
     medial = np.zeros(inside.shape, bool)
     core = inside & (d > min_depth)
     for axis in range(3):
-        for s in (1, -1):
-            nb_dirs = np.roll(dirs, s, axis=axis)
-            nb_in = np.roll(inside, s, axis=axis)
-            dot = (dirs * nb_dirs).sum(-1)
-            medial |= core & nb_in & (dot <= 0.0)
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        lo, hi = tuple(lo), tuple(hi)
+        # neighbours (i, i+1) along the axis, both inside, whose directions disagree
+        split = inside[lo] & inside[hi] & ((dirs[lo] * dirs[hi]).sum(-1) <= 0.0)
+        medial[lo] |= split
+        medial[hi] |= split
+    medial &= core
     idx = np.argwhere(medial)
     pts = grid.origin + h * idx
     return pts, d[medial].astype(np.float64)

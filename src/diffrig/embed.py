@@ -104,6 +104,7 @@ class _Problem:
             self.adj[j].append(i)
         self._pair_cache: dict = {}
         self._path_cache: dict = {}
+        self._lb_cache: dict = {}
 
     # ------------------------------------------------------------------ paths and sub-bones
     def path(self, a: int, b: int) -> np.ndarray:
@@ -307,8 +308,12 @@ class _Problem:
         return extra
 
     def lower_bound(self, k: int, sp: int) -> float:
-        t = self.pair_terms(k, sp)["total"]
-        return float(t.min()) if len(t) else REJECT
+        key = (k, sp)
+        lb = self._lb_cache.get(key)
+        if lb is None:
+            t = self.pair_terms(k, sp)["total"]
+            lb = self._lb_cache[key] = float(t.min()) if len(t) else REJECT
+        return lb
 
 
 def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expansions: int = 200_000):

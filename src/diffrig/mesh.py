@@ -169,7 +169,7 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
     from scipy.sparse.csgraph import connected_components
 
     e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+    _, counts = np.unique(e[:, 0] * np.int64(n_vertices) + e[:, 1], return_counts=True)
     a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
     n_comp, _ = connected_components(a, directed=False)
     used = np.zeros(n_vertices, bool)
