@@ -122,16 +122,6 @@ class _Problem:
         cum = np.concatenate([[0.0], np.cumsum(seg)])
         return cum / max(cum[-1], 1e-12)
 
-    def along_path(self, path: np.ndarray, fractions: np.ndarray) -> np.ndarray:
-        """Points at arc-length fractions along the polyline through the path's sphere centres."""
-        pts = self.d.centers[path]
-        if len(pts) == 1:
-            return np.repeat(pts, len(fractions), axis=0)
-        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
-        s = fractions * cum[-1]
-        return np.stack([np.interp(s, cum, pts[:, a]) for a in range(3)], axis=1)
-
     def paths_from(self, a: int, targets: np.ndarray) -> np.ndarray:
         """Shortest paths from sphere a to every target at once: (n_targets, L) node matrix, a first,
         padded with -1 after each target (unreachable targets give a row of -1)."""
@@ -154,7 +144,8 @@ class _Problem:
         return out
 
     def along_paths(self, nodes: np.ndarray, fractions: np.ndarray) -> np.ndarray:
-        """Vectorised `along_path` for a padded node matrix: (n_paths, len(fractions), 3)."""
+        """Points at arc-length fractions along the polylines through each padded path's sphere
+        centres: (n_paths, len(fractions), 3)."""
         c = self.d.centers
         valid = nodes >= 0
         pts = c[np.maximum(nodes, 0)]
@@ -370,8 +361,8 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
     pos = np.zeros((len(sk), 3))
     pos[red.joints[0]] = disc.centers[placed[0]]
     for k in range(1, len(red.joints)):
-        path = prob.path(placed[red.parents[k]], placed[k])
-        pts = prob.along_path(path, prob.chain_fractions(k))
+        nodes = prob.paths_from(placed[red.parents[k]], np.array([placed[k]]))
+        pts = prob.along_paths(nodes, prob.chain_fractions(k))[0]
         for j, x in zip(red.chains[k], pts):
             pos[j] = x
     pos = _extend_leaves(disc, sk, pos, vertices)
@@ -392,10 +383,8 @@ def humanoid_problem(prob: "_Problem", placed) -> str | None:
     """
     d, red, sk = prob.d, prob.red, prob.sk
     r_root = d.radii[placed[0]]
-    for k in range(1, len(red.joints)):
+    for k in sorted(prob.feet):
         j = red.joints[k]
-        if k not in prob.feet:
-            continue
         path = prob.path(placed[red.parents[k]], placed[k])
         outer = path[len(path) // 2:]
         if len(outer) and np.median(d.radii[outer]) > LIMB_RADIUS_RATIO * r_root:

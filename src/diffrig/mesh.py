@@ -121,7 +121,7 @@ def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
     if not hasattr(loaded, "vertices"):
         raise MeshError(path, "file holds no triangle mesh")
     if not hasattr(loaded, "faces") or len(loaded.faces) == 0:
-        if len(getattr(loaded, "vertices", ())) == 0:
+        if len(loaded.vertices) == 0:
             raise MeshError(path, "mesh has no vertices")
         raise MeshError(path, "mesh has no triangle faces (only points)")
     v = np.asarray(loaded.vertices, dtype=np.float64)
