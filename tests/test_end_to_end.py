@@ -13,9 +13,10 @@ from conftest import input_vertices, shared_file
 
 GT_MESH = "meshes/makehuman/mh_female_child/mh_female_child.obj"
 GT_RIG = "meshes/makehuman/mh_female_child/mh_female_child_cmu_mb_rig.txt"
-# Landmark mean error, % of the mesh height. Measured 1.95 % (2.43 % at d4c2258, 4.18 % at 987bef3;
-# Pinocchio: 1.92 % on this mesh); bound = 1.3 x the measurement, capped at 6 %. Tighten as it improves.
-MEASURED_MEAN_ERROR_PCT = 1.95
+# Landmark mean error, % of the mesh height. Measured 1.19 % with the cross-section calibration
+# (1.40 % at 499a889, 2.43 % at d4c2258, 4.18 % at 987bef3; Pinocchio: 1.92 % on this mesh);
+# bound = 1.3 x the measurement, capped at 6 %. Tighten as it improves.
+MEASURED_MEAN_ERROR_PCT = 1.19
 MEAN_ERROR_BOUND_PCT = min(6.0, round(1.3 * MEASURED_MEAN_ERROR_PCT, 1))
 
 

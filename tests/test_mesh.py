@@ -340,3 +340,42 @@ def test_inside_out_mesh_is_flipped_and_rigs_like_the_original(small_mesh_path, 
     r = diffrig.rig(mesh, skin=None)
     height = np.ptp(small_rig.positions[:, 1])
     assert np.abs(r.positions - small_rig.positions).max() < 0.01 * height
+
+
+def _tube(radius: float, centre, sections: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    t = trimesh.creation.cylinder(radius=radius, height=1.0, sections=sections)
+    t.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))  # axis along Y
+    t.apply_translation(centre)
+    return np.asarray(t.vertices), np.asarray(t.faces)
+
+
+def test_plane_section_of_a_tube():
+    from diffrig.mesh import plane_sections
+
+    v, f = _tube(0.3, [1.0, 2.0, 3.0])
+    point = np.array([1.1, 2.1, 2.95])  # inside, off the axis
+    (loop,) = plane_sections(v, f, point, [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(loop.centroid, [1.0, 2.1, 3.0], atol=1e-9)
+    # the outline is the 48-gon (each side cut in two by the side's diagonal): segment midpoints lie
+    # between r·cos(π/48) and r from the axis
+    assert 0.3 * np.cos(np.pi / 48) - 1e-9 <= loop.radius <= 0.3
+    assert loop.perimeter == pytest.approx(2 * 48 * 0.3 * np.sin(np.pi / 48), rel=1e-6)
+    assert abs(loop.winding) == pytest.approx(1.0, abs=1e-6)
+    (beside,) = plane_sections(v, f, [1.6, 2.1, 3.0], [0.0, 1.0, 0.0])  # same loop, point outside
+    assert abs(beside.winding) < 1e-6
+    assert plane_sections(v, f, [1.0, 5.0, 3.0], [0.0, 1.0, 0.0]) == []  # the plane misses the tube
+
+
+def test_enclosing_section_picks_the_loop_around_the_point():
+    """Two tubes cut by one plane (two legs): the loop returned is the one around the point, and a
+    plane tilted against the tube gives an ellipse whose centroid is still on the axis."""
+    from diffrig.mesh import enclosing_section
+
+    v1, f1 = _tube(0.2, [0.0, 0.0, 0.0])
+    v2, f2 = _tube(0.1, [0.5, 0.0, 0.0])
+    v, f = np.vstack([v1, v2]), np.vstack([f1, f2 + len(v1)])
+    sec = enclosing_section(v, f, [0.55, 0.0, 0.02], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(sec.centroid, [0.5, 0.0, 0.0], atol=1e-9)
+    sec = enclosing_section(v, f, [0.05, 0.1, 0.0], [0.3, 1.0, 0.0])
+    np.testing.assert_allclose(sec.centroid[[0, 2]], [0.0, 0.0], atol=2e-3)
+    assert enclosing_section(v, f, [0.3, 0.0, 0.0], [0.0, 1.0, 0.0]) is None  # between the tubes

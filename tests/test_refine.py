@@ -3,6 +3,7 @@ differences, and the solve's effect on the energy."""
 
 from __future__ import annotations
 
+import dataclasses
 import numpy as np
 import pytest
 
@@ -141,3 +142,30 @@ def test_pipeline_refinement_diagnostics(small_rig):
     r = small_rig.diagnostics["refinement"]
     assert r["energy_after"] <= r["energy_before"]
     assert r["steps"] > 0
+
+
+def test_calibration_depends_on_the_section_not_on_where_the_joint_was(small_problem, refined):
+    """A limb joint goes to its cross-section's centroid plus the learned offset: sliding the refined
+    knee or elbow across its section (not along the limb) does not change where it ends up, and a
+    template without the default names is left alone."""
+    p = small_problem
+    sk = p.skeleton
+    x = refined.positions
+    base = refine.calibrate(x, sk, p.mesh.vertices, p.mesh.faces, p.disc.grid.depth_at)
+    moved_any = False
+    for joint, (a, b) in (("left_knee", ("left_hip", "left_ankle")),
+                          ("right_elbow", ("right_shoulder", "right_wrist"))):
+        j = sk.index(joint)
+        chord = x[sk.index(b)] - x[sk.index(a)]
+        chord /= np.linalg.norm(chord)
+        across = np.cross(chord, [0.0, 0.0, 1.0])
+        across /= np.linalg.norm(across)
+        shifted = x.copy()
+        shifted[j] += 0.25 * max(float(p.disc.grid.depth_at(x[j][None])[0]), 0.0) * across
+        out = refine.calibrate(shifted, sk, p.mesh.vertices, p.mesh.faces, p.disc.grid.depth_at)
+        np.testing.assert_allclose(out[j], base[j], atol=1e-6, err_msg=joint)
+        moved_any |= bool(np.linalg.norm(base[j] - x[j]) > 1e-3)
+    assert moved_any
+    renamed = dataclasses.replace(sk, names=tuple(f"j{i}" for i in range(len(sk))))
+    np.testing.assert_array_equal(
+        refine.calibrate(x, renamed, p.mesh.vertices, p.mesh.faces, p.disc.grid.depth_at), x)

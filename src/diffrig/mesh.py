@@ -169,6 +169,78 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+@dataclass(frozen=True)
+class Section:
+    """One loop of a plane section of a mesh: its perimeter-weighted centroid, its mean distance from
+    that centroid (radius), its perimeter, and how many times it winds around the query point."""
+
+    centroid: np.ndarray
+    radius: float
+    perimeter: float
+    winding: float
+
+
+def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> list[Section]:
+    """The loops in which the plane through `point` with `normal` cuts the mesh.
+
+    Each crossed triangle gives one segment, oriented by the triangle's normal (so that the loops of a
+    closed, outward-facing surface all turn the same way); segments sharing a crossed edge belong to
+    the same loop. The winding number about `point` is the sum of the segments' signed angles / 2π:
+    ±1 for a loop around the point, 0 for one beside it."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    point = np.asarray(point, np.float64)
+    n = np.asarray(normal, np.float64)
+    n = n / np.linalg.norm(n)
+    side = (v - point) @ n > 0
+    s = (v - point) @ n
+    crossed = side[f].any(1) & ~side[f].all(1)
+    fc = f[crossed]
+    if not len(fc):
+        return []
+    edges = np.sort(np.stack([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]], 1), axis=-1)
+    cuts = side[edges[..., 0]] != side[edges[..., 1]]  # exactly two per crossed triangle
+    edges = edges[cuts].reshape(-1, 2, 2)
+    a, b = edges[..., 0], edges[..., 1]
+    t = s[a] / (s[a] - s[b])
+    seg = v[a] + t[..., None] * (v[b] - v[a])  # (m, 2, 3)
+    fn = np.cross(v[fc[:, 1]] - v[fc[:, 0]], v[fc[:, 2]] - v[fc[:, 0]])
+    backwards = np.einsum("ij,ij->i", seg[:, 1] - seg[:, 0], np.cross(n, fn)) < 0
+    seg[backwards] = seg[backwards][:, ::-1]
+    _, ends = np.unique(edges.reshape(-1, 2), axis=0, return_inverse=True)
+    ends = ends.reshape(-1, 2)
+    k = int(ends.max()) + 1
+    _, label = connected_components(sp.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
+                                                  shape=(k, k)), directed=False)
+    label = label[ends[:, 0]]
+    u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u0 /= np.linalg.norm(u0)
+    basis = np.stack([u0, np.cross(n, u0)], 1)
+    out = []
+    for loop in np.unique(label):
+        p = seg[label == loop]
+        length = np.linalg.norm(p[:, 1] - p[:, 0], axis=1)
+        if length.sum() <= 0.0:
+            continue
+        mid = 0.5 * (p[:, 0] + p[:, 1])
+        c = (mid * length[:, None]).sum(0) / length.sum()
+        q0, q1 = (p[:, 0] - point) @ basis, (p[:, 1] - point) @ basis
+        turn = np.arctan2(q0[:, 0] * q1[:, 1] - q0[:, 1] * q1[:, 0], (q0 * q1).sum(1)).sum()
+        r = float((np.linalg.norm(mid - c, axis=1) * length).sum() / length.sum())
+        out.append(Section(c, r, float(length.sum()), float(turn / (2 * np.pi))))
+    return out
+
+
+def enclosing_section(vertices, faces, point, normal) -> Section | None:
+    """The shortest loop of the plane section (`plane_sections`) that winds around `point`, e.g. the
+    limb's outline around a joint; None if no loop does (a point outside, or an open surface)."""
+    around = [sec for sec in plane_sections(vertices, faces, point, normal) if abs(sec.winding) > 0.5]
+    return min(around, key=lambda sec: sec.perimeter) if around else None
+
+
 def edge_topology(faces: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
     """(boundary edges, non-manifold edges, connected components) of a triangle mesh."""
     import scipy.sparse as sp

@@ -391,33 +391,80 @@ def _solve_jit(params, data, y0, max_steps, rtol, atol):
     return _jitted(_solve_impl)(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
-# Where rig makers put some joints relative to the medial axis, learned on mh_base ONLY (the dev mesh;
-# the other shapes and CesiumMan are held out): the mean offset from the refined joint to the
-# ground-truth joint, in units of the joint's depth (distance to the surface), for the character's
-# left side (x is mirrored on the right). Knees sit forward of the leg's medial axis, shoulders
-# (humerus heads) higher, elbows inward and higher. Measured effect (benchmarks/bench_rig.py): mean
-# landmark error on the held-out MakeHuman shapes 1.51 → 1.33 % of the height, CesiumMan 3.35 → 2.94 %.
-# Hips and ankles were tried and made the held-out error worse, so they are not corrected.
-JOINT_OFFSETS = {"knee": (-0.15, 0.10, 1.06), "shoulder": (0.22, 1.95, -0.09), "elbow": (-1.08, 0.89, -0.77)}
+# Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
+# and CesiumMan are held out). Knees, elbows and ankles: the ground-truth joint relative to the
+# centroid of the limb's cross-section through the refined joint (the plane perpendicular to the
+# limb's chord, e.g. hip → ankle for the knee), in units of that section's radius, in the limb's frame
+# (along the chord, forward, lateral; the character's left side, mirrored for the right). Elbows sit
+# back and towards the shoulder, ankles behind the shin's centre. Shoulders (humerus heads, inside
+# the torso, no limb section): a fixed offset from the refined joint in units of the mesh height.
+# Hips were tried and made the held-out error worse, so they are not corrected. Measured effect in
+# benchmarks/bench_rig.py and the README.
+SECTION_OFFSETS = {
+    "knee": (("hip", "ankle"), (-0.098, 0.155, -0.043)),
+    "elbow": (("shoulder", "wrist"), (-0.756, -0.543, -0.006)),
+    "ankle": (("knee", "ankle"), (0.027, -0.343, 0.043)),
+}
+HEIGHT_OFFSETS = {"shoulder": (0.0028, 0.0253, -0.0012)}
+LEVEL_CENTRED = ("hips",)  # central joints moved to the centroid of their horizontal section
 
 
-def calibrate(positions: np.ndarray, sk: Skeleton, depth_at, offsets: dict = JOINT_OFFSETS) -> np.ndarray:
-    """Move the joints named `left_<key>` / `right_<key>` (default template names) by offsets[key] ×
-    their depth (normalised frame), shortened where the full move would bring the joint within a
-    quarter of its depth of the surface (thin low-poly limbs). Other joints, and templates without
-    such names, are unchanged."""
-    x = np.array(positions, dtype=np.float64)
+def _limb_frame(chord: np.ndarray, sx: float) -> np.ndarray:
+    """Rows: along the chord, forward (+Z made perpendicular), lateral; x mirrored by sx."""
+    t = chord * np.array([sx, 1.0, 1.0])
+    t = t / np.linalg.norm(t)
+    fwd = np.array([0.0, 0.0, 1.0]) - t[2] * t
+    fwd /= max(np.linalg.norm(fwd), 1e-12)
+    return np.stack([t, fwd, np.cross(t, fwd)])
+
+
+def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: np.ndarray,
+              depth_at, sections: dict = SECTION_OFFSETS, heights: dict = HEIGHT_OFFSETS,
+              level: tuple = LEVEL_CENTRED) -> np.ndarray:
+    """Move the joints named `left_<key>` / `right_<key>` (default template names) to where rig makers
+    put them (see SECTION_OFFSETS): limb joints to their cross-section's centroid plus the learned
+    offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
+    computed from the refined positions. A limb joint whose section does not enclose it (open or odd
+    meshes) is left alone; a move that would bring a joint within a quarter of its depth of the
+    surface is shortened (thin low-poly limbs). Templates without such names are unchanged."""
+    from .mesh import enclosing_section
+
+    x0 = np.asarray(positions, np.float64)
+    x = x0.copy()
+    height = float(np.ptp(vertices[:, 1]))
+    names = set(sk.names)
+    for key in level:
+        if key in names:
+            j = sk.index(key)
+            sec = enclosing_section(vertices, faces, x0[j], np.array([0.0, 1.0, 0.0]))
+            if sec is not None:
+                x[j] = _inside_step(x0[j], sec.centroid - x0[j], depth_at)
     for side, sx in (("left_", 1.0), ("right_", -1.0)):
-        for key, off in offsets.items():
-            if side + key in sk.names:
+        mirror = np.array([sx, 1.0, 1.0])
+        for key, ((a, b), off) in sections.items():
+            if not {side + key, side + a, side + b} <= names:
+                continue
+            j = sk.index(side + key)
+            chord = x0[sk.index(side + b)] - x0[sk.index(side + a)]
+            sec = enclosing_section(vertices, faces, x0[j], chord)
+            if sec is None:
+                continue
+            step = sec.centroid - x0[j] + mirror * (_limb_frame(chord, sx).T @ (np.array(off) * sec.radius))
+            x[j] = _inside_step(x0[j], step, depth_at)
+        for key, off in heights.items():
+            if side + key in names:
                 j = sk.index(side + key)
-                depth = max(float(depth_at(x[j][None])[0]), 0.0)
-                step = np.array([sx * off[0], off[1], off[2]]) * depth
-                for scale in (1.0, 0.75, 0.5, 0.25):
-                    if float(depth_at((x[j] + scale * step)[None])[0]) >= 0.25 * depth:
-                        x[j] += scale * step
-                        break
+                x[j] = _inside_step(x0[j], mirror * np.array(off) * height, depth_at)
     return x
+
+
+def _inside_step(p: np.ndarray, step: np.ndarray, depth_at) -> np.ndarray:
+    """p + the longest of step × (1, 0.75, 0.5, 0.25) that keeps a quarter of p's depth, else p."""
+    depth = max(float(depth_at(p[None])[0]), 0.0)
+    for scale in (1.0, 0.75, 0.5, 0.25):
+        if float(depth_at((p + scale * step)[None])[0]) >= 0.25 * depth:
+            return p + scale * step
+    return p
 
 
 def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
