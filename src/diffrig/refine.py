@@ -26,7 +26,10 @@ smooth terms and approximate across the field's cell faces.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -391,6 +394,75 @@ def _solve_jit(params, data, y0, max_steps, rtol, atol):
     return _jitted(_solve_impl)(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
+# Ahead-of-time copies of `refine`'s compiled solve (jax.export), for short-lived processes (the CLI):
+# a fresh process that finds one skips tracing optimistix's solver, and even importing optimistix,
+# about 1.2 s of a cold `diffrig rig`. Set AOT_ENV to a folder to use it; the artifacts are keyed by
+# the jax/jaxlib versions, this file, the solver libraries and the argument shapes, and serve only
+# the machine that made them (CPU custom calls such as LAPACK's are exported without their
+# cross-version guarantees). Without the variable, or if anything fails, the jitted path is used.
+AOT_ENV = "DIFFRIG_AOT_CACHE"
+_AOT: dict = {}
+
+
+def _aot_key(args, max_steps: int) -> str:
+    import jax
+    import jaxlib
+    from importlib.metadata import version
+
+    h = hashlib.sha256()
+    h.update(Path(__file__).read_bytes())
+    for pkg in ("optimistix", "equinox", "lineax"):
+        h.update(f"{pkg}={version(pkg)};".encode())
+    h.update(f"jax={jax.__version__};jaxlib={jaxlib.__version__};{jax.default_backend()};"
+             f"steps={max_steps};".encode())
+    for leaf in jax.tree_util.tree_leaves(args):
+        h.update(f"{leaf.shape}{leaf.dtype};".encode())
+    return h.hexdigest()[:24]
+
+
+def _flat_solve(max_steps):
+    def fn(p, d, y0):
+        return _solve_with_energies(RefineParams(*p), RefineData(*d), y0, max_steps)
+    return fn
+
+
+def _export(args, max_steps: int) -> bytes:
+    """Serialised jax.export of the solve for these argument shapes (traces optimistix)."""
+    import re
+
+    import jax
+
+    fn = jax.jit(_flat_solve(max_steps))
+    targets = set(re.findall(r"custom_call @([A-Za-z0-9_.]+)", fn.lower(*args).as_text()))
+    checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in sorted(targets)]
+    return jax.export.export(fn, disabled_checks=checks)(*args).serialize()
+
+
+def _aot_solve(cache: Path, params, data, y0, max_steps: int):
+    """`_solve_with_energies` through an exported copy in `cache` (made there on first use), or None
+    if that cannot be done (no flatbuffers, unwritable folder, an unexportable program...)."""
+    import jax
+
+    args = (list(params), list(data), y0)
+    try:
+        key = _aot_key(args, max_steps)
+        call = _AOT.get(key)
+        if call is None:
+            path = cache / f"refine-{key}.jaxexport"
+            if path.exists():
+                blob = path.read_bytes()
+            else:
+                blob = _export(args, max_steps)
+                cache.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+                tmp.write_bytes(blob)
+                os.replace(tmp, path)
+            call = _AOT[key] = jax.jit(jax.export.deserialize(bytearray(blob)).call)
+        return call(*args)
+    except Exception:  # noqa: BLE001 - any failure falls back to the ordinary jitted solve
+        return None
+
+
 # Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
 # and CesiumMan are held out). Knees, elbows and ankles: the ground-truth joint relative to the
 # centroid of the limb's cross-section through the refined joint (the plane perpendicular to the
@@ -475,6 +547,10 @@ def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np
     p0, data = build(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
     y0 = jnp.asarray(initial, jnp.float32)
-    x, steps, ok, e0, e1 = _jitted(_solve_with_energies)(params, data, y0, max_steps=max_steps)
+    aot = os.environ.get(AOT_ENV)
+    out = _aot_solve(Path(aot), params, data, y0, max_steps) if aot else None
+    if out is None:
+        out = _jitted(_solve_with_energies)(params, data, y0, max_steps=max_steps)
+    x, steps, ok, e0, e1 = out
     return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
                       energy_after=float(e1), steps=int(steps), success=bool(ok))
