@@ -79,8 +79,9 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     Returns (grid, inside mask, unit directions from the closest surface point, (n,3) per grid point
     (zero where not computed)).
     """
-    import igl
     import scipy.ndimage as ndi
+
+    from .mesh import surface_queries
 
     lo, hi = vertices.min(0), vertices.max(0)
     h = float((hi - lo).max()) / resolution
@@ -93,7 +94,7 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     inside = inside_mask(v, f, pts, origin, h, tuple(shape))
     band = ndi.binary_dilation(inside, iterations=2)
     exact = band.ravel()
-    d2, _, closest = igl.point_mesh_squared_distance(pts[exact], v, f)
+    d2, _, closest = surface_queries(v, f).squared_distance(pts[exact])
     dist = np.sqrt(np.maximum(d2, 0))
     far = ndi.distance_transform_edt(~inside) * h  # coarse outside distance
     depth = -far.ravel().astype(np.float32)
@@ -129,13 +130,15 @@ def inside_mask(v, f, pts, origin, h, shape) -> np.ndarray:
     The winding number is only evaluated near the surface (surface cells dilated by one); every
     connected region of the remaining cells lies wholly inside or outside, so one evaluation per
     region labels it (a 4-5× saving over evaluating every grid point)."""
-    import igl
     import scipy.ndimage as ndi
 
+    from .mesh import surface_queries
+
+    winding = surface_queries(v, f).winding_number
     near = ndi.binary_dilation(surface_voxels(v, f, origin, h, shape), iterations=1)
     inside = np.zeros(shape, bool)
     flat_near = near.ravel()
-    inside.ravel()[flat_near] = igl.fast_winding_number(v, f, pts[flat_near]) > 0.5
+    inside.ravel()[flat_near] = winding(pts[flat_near]) > 0.5
     regions, n = ndi.label(~near)
     if n:
         reps = []
@@ -143,7 +146,7 @@ def inside_mask(v, f, pts, origin, h, shape) -> np.ndarray:
             local = np.unravel_index(np.argmax(regions[sl] == label), regions[sl].shape)
             reps.append(np.ravel_multi_index(tuple(s.start + i for s, i in zip(sl, local)), shape))
         reps = np.array(reps)
-        region_in = igl.fast_winding_number(v, f, pts[reps]) > 0.5
+        region_in = winding(pts[reps]) > 0.5
         inside |= np.concatenate([[False], region_in])[regions]
     return inside
 

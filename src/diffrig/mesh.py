@@ -169,6 +169,54 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+class SurfaceQueries:
+    """Inside and distance queries against one triangle mesh, through libigl's fast-winding-number
+    BVH (Barill et al. 2018) and AABB tree, each built once on first use and reused: a rig asks
+    ~10 such queries of the same mesh, and building the trees was ~0.2 s of a 13k-vertex rig."""
+
+    def __init__(self, vertices, faces):
+        self.v = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.f = np.ascontiguousarray(faces, dtype=np.int64)
+        self._bvh = None
+        self._aabb = None
+
+    def winding_number(self, points) -> np.ndarray:
+        """Generalised winding number at each point (≈1 inside, ≈0 outside, also for open meshes)."""
+        import igl
+
+        if self._bvh is None:
+            self._bvh = igl.FastWindingNumberBVH()
+            self._bvh.init(self.v, self.f, 2)
+        return self._bvh.winding_number(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3), 2.0)
+
+    def squared_distance(self, points):
+        """(squared distances, closest faces, closest points) from each point to the surface."""
+        import igl
+
+        if self._aabb is None:
+            self._aabb = igl.AABB()
+            self._aabb.init(self.v, self.f)
+        return self._aabb.squared_distance(self.v, self.f,
+                                           np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3))
+
+
+_QUERIES: dict = {}
+
+
+def surface_queries(vertices, faces) -> SurfaceQueries:
+    """The `SurfaceQueries` of this mesh, shared by every stage that asks (a few recent meshes kept)."""
+    import hashlib
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    key = hashlib.sha1(v.tobytes() + b"|" + f.tobytes()).hexdigest()
+    q = _QUERIES.pop(key, None) or SurfaceQueries(v, f)
+    _QUERIES[key] = q  # most recent last
+    while len(_QUERIES) > 4:
+        _QUERIES.pop(next(iter(_QUERIES)))
+    return q
+
+
 @dataclass(frozen=True)
 class Section:
     """One loop of a plane section of a mesh: its perimeter-weighted centroid, its mean distance from

@@ -132,19 +132,19 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
     sk = template.with_positions(m.to_input(positions))
-    weights = _skin(m, sk, positions, skin, timings, diag, progress)
+    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid)
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
 
 
-def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress):
+def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None):
     if method is None:
         return None
     from . import skin as skin_mod
 
     with _timed(timings, "skin", progress):
-        w = skin_mod.skin(m, sk, method, positions=positions)
+        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid)
     diag["skin"] = w.diagnostics
     return w
 

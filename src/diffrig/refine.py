@@ -285,7 +285,7 @@ def sagittal_plane(vertices, faces) -> tuple[float, float]:
     """(x of the mesh's mirror plane, 1.0) if the mesh is mirror-symmetric across a plane x = c, else
     (0.0, 0.0). c is the x of the surface's area centroid; symmetric: the vertices mirrored across it
     lie within SYMMETRY_TOLERANCE (mean) of the surface."""
-    import igl
+    from .mesh import surface_queries
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -293,7 +293,7 @@ def sagittal_plane(vertices, faces) -> tuple[float, float]:
     c = float((v[f].mean(axis=1)[:, 0] * area).sum() / max(area.sum(), 1e-30))
     sample = v[:: max(1, len(v) // 4000)].copy()
     sample[:, 0] = 2 * c - sample[:, 0]
-    d2, _, _ = igl.point_mesh_squared_distance(sample, v, f)
+    d2, _, _ = surface_queries(v, f).squared_distance(sample)
     return (c, 1.0) if float(np.sqrt(d2).mean()) < SYMMETRY_TOLERANCE else (0.0, 0.0)
 
 

@@ -59,20 +59,24 @@ class Weights:
         return idx.astype(np.int64), val.astype(np.float32)
 
 
-def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION):
-    """(depth_at, tolerance) for the heat visibility test, from a coarse depth grid."""
+def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION, grid=None):
+    """(depth_at, tolerance) for the heat visibility test: from `grid` (a `discretize.Grid` of this
+    mesh, e.g. the rig's own) if given, else from a coarse depth grid made here."""
     from ..discretize import depth_grid
 
-    grid, _, _ = depth_grid(np.asarray(vertices), np.asarray(faces), resolution=resolution)
+    if grid is None:
+        grid, _, _ = depth_grid(np.asarray(vertices), np.asarray(faces), resolution=resolution)
     return grid.depth_at, 0.5 * grid.spacing
 
 
 def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float = 3.0,
-         fit_options: dict | None = None) -> Weights:
+         fit_options: dict | None = None, grid=None) -> Weights:
     """Skin weights for `skeleton` inside `mesh` (a `diffrig.Mesh`).
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
-    (normalised frame) is given. method: 'nearest', 'heat' or 'fitted'.
+    (normalised frame) is given. method: 'nearest', 'heat' or 'fitted'. grid: a depth grid of the
+    mesh already at hand (normalised frame; `rig` passes its discretization's) for the visibility
+    test, saving the coarse one otherwise made for it.
     """
     if method not in METHODS:
         raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)})")
@@ -81,7 +85,7 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     if method == "nearest":
         return Weights(nearest_joint(v, p), skeleton.names, "nearest", {"method": "nearest"})
     bones = skin_bones(skeleton.parents, p, v, f)
-    depth_at, tol = visibility_field(v, f)
+    depth_at, tol = visibility_field(v, f, grid=grid)
     w, diag = bone_heat(v, f, bones, len(skeleton), depth_at, tol, heat=heat)
     diag["leaf_extensions"] = [skeleton.names[j] for j in bones.owner[bones.extension]]
     if method == "heat":

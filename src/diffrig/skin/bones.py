@@ -31,13 +31,13 @@ class Bones:
 def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np.ndarray:
     """Distance along each ray (origin, unit direction) at which it first leaves the inside
     (generalised winding number < 1/2), up to `length`; one winding-number call for all rays."""
-    import igl
+    from ..mesh import surface_queries
 
     if len(origins) == 0:
         return np.zeros(0)
     t = np.linspace(0.0, length, steps + 1)[1:]
     pts = origins[:, None, :] + t[None, :, None] * directions[:, None, :]
-    w = igl.fast_winding_number(v, f, np.ascontiguousarray(pts.reshape(-1, 3))).reshape(len(origins), -1)
+    w = surface_queries(v, f).winding_number(pts).reshape(len(origins), -1)
     out = w < 0.5
     first = np.where(out.any(axis=1), out.argmax(axis=1), len(t) - 1)
     return t[first]
@@ -52,7 +52,7 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
     tail_depth: a leaf closer to the surface than this fraction of the mesh's largest extent is a
     tail (MakeHuman's ends lie ≤ 0.5 % deep, CesiumMan's weighted leaves ≥ 1 %).
     """
-    import igl
+    from ..mesh import surface_queries
 
     parents = np.asarray(parents, dtype=np.int64)
     pos = np.asarray(positions, dtype=np.float64)
@@ -68,8 +68,9 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
         bone = pos[leaves] - pos[parents[leaves]]
         length = np.linalg.norm(bone, axis=1)
         q = np.ascontiguousarray(pos[leaves])
-        inside = igl.fast_winding_number(v, f, q) > 0.5
-        depth = np.sqrt(igl.point_mesh_squared_distance(q, v, f)[0])
+        queries = surface_queries(v, f)
+        inside = queries.winding_number(q) > 0.5
+        depth = np.sqrt(queries.squared_distance(q)[0])
         extent = float(np.ptp(v, axis=0).max())
         ok = inside & (length > 0) & (depth > tail_depth * extent)
         u = bone[ok] / length[ok, None]
