@@ -8,7 +8,8 @@ For each mesh:
 - warm, in-process: a fresh worker process (this script with --worker) imports diffrig, calls
   `diffrig.rig` once (JIT compilation, timed as "first call"), then times `--runs` more calls (3, or
   1 with --quick); the median of those is reported, total and per stage (`Rig.timings_s`). The
-  worker runs with the library's defaults, so without the CLI's persistent compilation cache.
+  worker runs with the library's defaults, so without the CLI's persistent compilation cache, and
+  empties the per-mesh search-tree cache (`diffrig.mesh.surface_queries`) before each timed call.
 - peak memory: read in the worker from /proc/self/status. VmHWM at the end of the first call is the
   peak of a process that imports diffrig and rigs the mesh once (what a script or the CLI needs);
   then the high-water mark is reset (`echo 5 > /proc/self/clear_refs`) and VmHWM after the timed runs
@@ -17,8 +18,9 @@ For each mesh:
 - cold CLI: wall time of `diffrig rig MESH -o TMPDIR` as a subprocess, with its ru_maxrss from
   os.wait4: first one run with an empty private compilation cache (a first-ever start), then
   `--runs` runs with the persistent cache the CLI normally uses (~/.cache/diffrig/jax or
-  $DIFFRIG_JAX_CACHE), whose median is the "cold CLI" time; a run that added cache entries found
-  the cache cold, and the tables say so.
+  $DIFFRIG_JAX_CACHE, and beside it the ahead-of-time copies of the refinement, `jax-aot`), whose
+  median is the "cold CLI" time; a run that added cache entries found the cache cold, and the
+  tables say so.
 - status: "ok", or the error message (exit status 2 with a message is a valid outcome).
 - Pinocchio's recorded wall time and peak RSS (../shared/baselines/pinocchio/results.json), with
   the ratios ours / Pinocchio.
@@ -122,6 +124,7 @@ def worker(mesh_path: str, runs: int) -> dict:
     import numpy as np
 
     import diffrig
+    from diffrig.mesh import _QUERIES as surface_queries_cache
 
     out: dict = {"import_s": time.perf_counter() - t_import, "src_sha": src_fingerprint()}
     t = time.perf_counter()
@@ -141,6 +144,7 @@ def worker(mesh_path: str, runs: int) -> dict:
     reset = _reset_hwm()
     walls, cpus, stages = [], [], []
     for _ in range(runs):
+        surface_queries_cache.clear()  # each timed run builds its own search trees, as a new mesh would
         t, c = time.perf_counter(), time.process_time()
         r = diffrig.rig(mesh_path)
         walls.append(time.perf_counter() - t)
@@ -245,6 +249,11 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("DIFFRIG_JAX_CACHE") or Path.home() / ".cache" / "diffrig" / "jax")
 
 
+def _aot_dir(cache: Path) -> Path:
+    """Where the CLI keeps its ahead-of-time refinement copies for this compilation cache."""
+    return Path(os.environ.get("DIFFRIG_AOT_CACHE") or str(cache).rstrip(os.sep) + "-aot")
+
+
 def _count_files(d: Path) -> int:
     return sum(len(f) for _, _, f in os.walk(d)) if d.is_dir() else 0
 
@@ -256,16 +265,19 @@ def bench_cli(mesh: Path, runs: int) -> dict:
     out: dict = {"command": " ".join(_cli_command() + ["rig", "MESH", "-o", "TMPDIR"]), "cache_dir": str(cache)}
     timed = []
     with tempfile.TemporaryDirectory(prefix="diffrig-bench-") as tmp:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith("JAX_COMPILATION_CACHE") and k != "DIFFRIG_AOT_CACHE"}
         env["DIFFRIG_JAX_CACHE"] = os.path.join(tmp, "empty-cache")
         res = run_child(_cli_command() + ["rig", str(mesh), "-o", os.path.join(tmp, "empty")], env=env)
+        empty = Path(env["DIFFRIG_JAX_CACHE"])
         out["empty_cache_run"] = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"],
-                                  "cache_entries_written": _count_files(Path(env["DIFFRIG_JAX_CACHE"]))}
+                                  "cache_entries_written": _count_files(empty) + _count_files(_aot_dir(empty))}
+        aot = _aot_dir(cache)
         for i in range(runs):
-            before = _count_files(cache)
+            before = _count_files(cache) + _count_files(aot)
             res = run_child(_cli_command() + ["rig", str(mesh), "-o", os.path.join(tmp, f"run{i}")])
-            rec = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"],
-                   "cache_entries_before": before, "cache_entries_added": _count_files(cache) - before}
+            rec = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"], "cache_entries_before": before,
+                   "cache_entries_added": _count_files(cache) + _count_files(aot) - before}
             if res["rc"] != 0:
                 rec["error"] = (res["stderr"].strip().splitlines() or [""])[-1][:300]
             timed.append(rec)
@@ -492,10 +504,10 @@ def render_markdown(res: dict) -> tuple[str, str, str]:
     timings = (
         timings_table(res) + "\n\n"
         f"Warm: median of {res['runs']} `diffrig.rig` calls in a process that has already rigged the mesh once "
-        "(stage columns are medians of `Rig.timings_s`; warm CPU: median process CPU time of those calls, all threads, which shows when the wall time was inflated by other load on the machine); first call: the compiling call in a fresh process "
+        "(each building its own search trees; stage columns are medians of `Rig.timings_s`; warm CPU: median process CPU time of those calls, all threads, which shows when the wall time was inflated by other load on the machine); first call: the compiling call in a fresh process "
         "(library default, no persistent cache). Cold CLI: median wall time of "
         f"{res['runs']} `diffrig rig MESH -o DIR` processes using the persistent JAX compilation cache "
-        f"({_cache_dir()}; \"(k compiled)\" marks runs that added cache entries, i.e. found the cache cold; "
+        f"({_cache_dir()}, with the refinement's ahead-of-time copy beside it; \"(k compiled)\" marks runs that added cache entries, i.e. found the cache cold; "
         "no mark: the cache was warm for every run). CLI empty cache: one such process with an empty, "
         "private cache (a first-ever start, which compiles). Peak MB: VmHWM of a fresh process that imports diffrig and rigs once / of the "
         "warmed process over the timed runs (high-water mark reset in between); CLI peak: ru_maxrss of the "
