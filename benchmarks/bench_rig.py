@@ -124,7 +124,7 @@ def worker(mesh_path: str, runs: int) -> dict:
     import numpy as np
 
     import diffrig
-    from diffrig.mesh import _QUERIES as surface_queries_cache
+    from diffrig.mesh import clear_surface_queries
 
     out: dict = {"import_s": time.perf_counter() - t_import, "src_sha": src_fingerprint()}
     t = time.perf_counter()
@@ -144,7 +144,7 @@ def worker(mesh_path: str, runs: int) -> dict:
     reset = _reset_hwm()
     walls, cpus, stages = [], [], []
     for _ in range(runs):
-        surface_queries_cache.clear()  # each timed run builds its own search trees, as a new mesh would
+        clear_surface_queries()  # each timed run builds its own search trees, as a new mesh would
         t, c = time.perf_counter(), time.process_time()
         r = diffrig.rig(mesh_path)
         walls.append(time.perf_counter() - t)

@@ -98,9 +98,14 @@ def score(W, G, vin, faces_in, T, height) -> dict:
 
 
 def timed(fn, runs: int = 3):
+    """(result, median wall time of `runs` calls after a first one); each call builds its own search
+    trees (the per-mesh cache of `diffrig.mesh.surface_queries` is emptied first), as a new mesh would."""
+    from diffrig.mesh import clear_surface_queries
+
     fn()
     ts = []
     for _ in range(runs):
+        clear_surface_queries()
         t = time.perf_counter()
         out = fn()
         ts.append(time.perf_counter() - t)

@@ -217,6 +217,11 @@ def surface_queries(vertices, faces) -> SurfaceQueries:
     return q
 
 
+def clear_surface_queries() -> None:
+    """Forget the cached search trees (benchmarks time each rig with its own, as a new mesh has)."""
+    _QUERIES.clear()
+
+
 @dataclass(frozen=True)
 class Section:
     """One loop of a plane section of a mesh: its perimeter-weighted centroid, its mean distance from
