@@ -336,6 +336,29 @@ def test_discovery_names_and_list_files(tmp_path):
         batch.discover(tmp_path / "missing")
 
 
+def test_fix_orientation_rigs_a_lying_mesh_and_is_part_of_resume(cluster, tmp_path):
+    import trimesh
+
+    from diffrig.export import read_glb
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    tm = trimesh.load(str(shared_file(FEMALE)), process=False, force="mesh")
+    tm.vertices = np.asarray(tm.vertices)[:, [0, 2, 1]] * [1, -1, 1]  # lying on its back (+Z up)
+    tm.export(folder / "lying.obj")
+    out = tmp_path / "out"
+    refused = batch.run_batch(folder, out, client=cluster, progress=False)
+    assert refused.exit_code == 1 and "fix-orientation" in refused.records[0].error
+    fixed = batch.run_batch(folder, out, client=cluster, progress=False, fix_orientation=True)
+    assert fixed.exit_code == 0 and fixed.records[0].fix_orientation, fixed.records[0].error
+    check_outputs(out / "lying")
+    g = read_glb(out / "lying" / "character.glb")
+    assert np.allclose(np.abs(np.asarray(g["extras"]["upright_rotation"])),
+                       [[1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=1e-9)
+    again = batch.run_batch(folder, out, client=cluster, progress=False, fix_orientation=True)
+    assert [r.reused for r in again.records] == [True]
+
+
 def _prev(job: Job, out, **kw) -> Record:
     fields = dict(input=job.input, name=job.name, hash=job.hash, version=batch.__version__,
                   method="heat", status="ok", output=job.name)
@@ -437,3 +460,17 @@ def test_summary_text_counts_and_kinds():
     batch.print_summary(result, file=buf)
     text = buf.getvalue()
     assert "1 ok, 1 failed, 1 skipped" in text and "1 bad file" in text and "b: bad" in text
+
+
+def test_plan_redoes_a_result_rigged_with_another_orientation_setting(tmp_path):
+    job = Job(input="/m/a.obj", name="a", hash="sha256:a")
+    (tmp_path / "a").mkdir()
+    for f in batch.OUTPUT_FILES:
+        (tmp_path / "a" / f).write_text("x")
+    prev = {"a": _prev(job, str(tmp_path), fix_orientation=True)}
+    assert [j.name for j in batch.make_plan([job], str(tmp_path), Settings(), previous=prev).run] == ["a"]
+    same = batch.make_plan([job], str(tmp_path), Settings(fix_orientation=True), previous=prev)
+    assert [r.status for r in same.decided] == ["skipped"] and same.run == ()
+    # manifests written before the setting existed read as rigged without it
+    old = Record.from_json({k: v for k, v in prev["a"].to_json().items() if k != "fix_orientation"})
+    assert old.fix_orientation is False

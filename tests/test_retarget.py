@@ -210,3 +210,46 @@ def test_a_pose_source_onto_a_t_pose_target(tmp_path, target, walk_results):
     err = {m: MM.limb_direction_error(retarget(t_pose, clip, method=m).positions(t_pose), t_pose.names,
                                       src_pos, clip.names, jmap) for m in ("naive", "rotation")}
     assert err["rotation"] < 2.0 and err["naive"] > 10.0, err
+
+
+def _animated_joints(glb_path, name: str) -> np.ndarray:
+    """(F, J, 3) joint positions of one animation of a character.glb, in the file's frame."""
+    from diffrig.export import read_glb
+    from diffrig.motion.bvh import forward_kinematics_np, quaternion_to_matrix
+
+    g = read_glb(glb_path)
+    (a,) = [a for a in g["animations"] if a.name == name]
+    pos = np.asarray(g["positions"])
+    par = np.asarray(g["parents"])
+    offsets = pos - np.where(par[:, None] >= 0, pos[np.maximum(par, 0)], 0.0)
+    return forward_kinematics_np(tuple(g["parents"]), offsets, quaternion_to_matrix(a.rotations),
+                                 a.root_translation)[0]
+
+
+def test_animate_a_character_rigged_lying_down(tmp_path, small_rig, small_mesh_path):
+    """A mesh that lies down, rigged with fix_orientation, is animated upright: its animation, turned
+    upright, is the upright character's (the glb carries the rotation; the tracks come back in the
+    file's frame). Without the rotation the clip would be retargeted onto a character 'standing'
+    as tall as the body is thick."""
+    import trimesh
+
+    import diffrig
+    from diffrig.mesh import mesh_from_arrays
+
+    tm = trimesh.load(str(small_mesh_path), process=False, force="mesh")
+    a = np.radians(90.0)
+    lie = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    lying = diffrig.rig(mesh_from_arrays(np.asarray(tm.vertices) @ lie.T, np.asarray(tm.faces),
+                                         path="lying.obj", fix_orientation=True))
+    clip = shared_file("bvh/cmu_jumping_jacks.bvh")
+    paths = {}
+    for label, r in (("upright", small_rig), ("lying", lying)):
+        out = tmp_path / label
+        diffrig.write_outputs(r, out)
+        diffrig.animate(out, [clip], frames=(0, 40))
+        paths[label] = out / "character.glb"
+    up = _animated_joints(paths["upright"], "cmu_jumping_jacks")
+    back = _animated_joints(paths["lying"], "cmu_jumping_jacks") @ lie  # file frame → upright
+    height = float(np.ptp(np.asarray(tm.vertices)[:, 1]))
+    assert np.abs(back - up).max() < 1e-3 * height
+    assert np.ptp(up[:, :, 1], axis=0).max() > 0.05 * height  # it is a jump: the joints do move

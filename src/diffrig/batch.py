@@ -100,6 +100,7 @@ class Settings:
     hooks: tuple = ()
     clips: tuple = ()  # absolute paths of BVH clips retargeted onto every mesh
     clip_hashes: tuple = ()  # their content hashes (part of what a rerun compares)
+    fix_orientation: bool = False  # rotate meshes that lie down or face away (`pipeline.rig`)
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,7 @@ class Record:
     duplicate_of: str | None = None
     reused: bool = False
     clips: tuple = ()  # content hashes of the clips added to character.glb
+    fix_orientation: bool = False  # the mesh was rigged with fix_orientation
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -363,13 +365,14 @@ def _outputs_exist(outdir: str, output: str | None) -> bool:
 
 def _same_input(prev: Record | None, job: Job, settings: Settings) -> bool:
     return (prev is not None and prev.hash == job.hash and prev.version == __version__
-            and prev.method == settings.method and tuple(prev.clips) == tuple(settings.clip_hashes))
+            and prev.method == settings.method and tuple(prev.clips) == tuple(settings.clip_hashes)
+            and prev.fix_orientation == settings.fix_orientation)
 
 
 def _record(job: Job, settings: Settings, status: str, **fields) -> Record:
     return Record(input=job.input, name=job.name, hash=job.hash, version=__version__,
                   method=settings.method, status=status, finished=_now(), clips=settings.clip_hashes,
-                  **fields)
+                  fix_orientation=settings.fix_orientation, **fields)
 
 
 def _reuse(prev: Record, job: Job, settings: Settings, outdir: str) -> Record | None:
@@ -498,6 +501,7 @@ def _rig_one(request: dict) -> dict:
     tmp = os.path.join(outdir, f".{name}.tmp-{os.getpid()}")
     try:
         r = pipeline.rig(request["input"], skin=request["method"],
+                         fix_orientation=bool(request.get("fix_orientation")),
                          progress=lambda s: stage.__setitem__(0, s))
         if not np.all(np.isfinite(r.positions)):
             stage[0] = "refine"
@@ -698,7 +702,8 @@ def rig_task(job: Job, outdir: str, settings: Settings) -> Outcome:
     start = time.perf_counter()
     worker, worker_limit = _worker_info()
     request = {"input": job.input, "name": job.name, "outdir": outdir, "method": settings.method,
-               "hooks": [list(h) for h in settings.hooks], "clips": list(settings.clips)}
+               "hooks": [list(h) for h in settings.hooks], "clips": list(settings.clips),
+               "fix_orientation": settings.fix_orientation}
     try:
         proc = _rig_process(settings.cache_dir)
         started = time.perf_counter() - start
@@ -917,7 +922,7 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
               client=None, method: str = "heat", force: bool = False,
               timeout_s: float | None = DEFAULT_TIMEOUT_S, memory_limit=None,
               progress: bool | None = None, on_record=None, report: bool = True,
-              clips=()) -> BatchResult:
+              clips=(), fix_orientation: bool = False) -> BatchResult:
     """Rig every mesh of `input_path` (a folder, a text file of paths, one mesh, or a list of paths)
     on Dask and write OUTDIR/<name>/, OUTDIR/manifest.jsonl and OUTDIR/report.html.
 
@@ -928,7 +933,8 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
     default 'auto', i.e. the machine's memory shared by the workers; the rig process is held to it
     too); progress: a progress bar (None: when stderr is a terminal); on_record: called with each
     Record right after it is written to the manifest; clips: BVH files retargeted onto every mesh
-    (one glTF animation each, `pipeline.animate`), checked before anything runs. Raises BatchError
+    (one glTF animation each, `pipeline.animate`), checked before anything runs; fix_orientation:
+    rotate meshes that lie down or face away (else they fail with that message). Raises BatchError
     for user mistakes.
     """
     started = time.perf_counter()
@@ -941,7 +947,8 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
     clip_paths, clip_hashes = _check_clips(clips)
     settings = Settings(method=method, timeout_s=timeout_s or None, memory_limit=limit,
                         cache_dir=_cache_dir(local=client is None and scheduler is None),
-                        hooks=_hooks(), clips=clip_paths, clip_hashes=clip_hashes)
+                        hooks=_hooks(), clips=clip_paths, clip_hashes=clip_hashes,
+                        fix_orientation=bool(fix_orientation))
     manifest_path = os.path.join(outdir, MANIFEST)
     records: list = []
     with _locked(outdir):
@@ -1124,7 +1131,7 @@ def run_cli(args) -> int:
     try:
         result = run_batch(args.input, args.out, workers=args.workers, scheduler=args.scheduler,
                            method=args.method, force=args.force, timeout_s=timeout,
-                           memory_limit=args.memory_limit,
+                           memory_limit=args.memory_limit, fix_orientation=args.fix_orientation,
                            clips=[c for group in (args.clip or []) for c in group])
     except KeyboardInterrupt:
         print("diffrig: interrupted; the meshes finished so far are in the manifest, rerun to resume",

@@ -98,6 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="use a running Dask scheduler, e.g. tcp://host:8786")
     b.add_argument("--method", choices=("heat", "fitted", "nearest"), default="heat", help="skin weights")
+    b.add_argument("--fix-orientation", action="store_true",
+                   help="rotate meshes that lie down or face away to +Y up, facing +Z")
     b.add_argument("--force", action="store_true", help="redo meshes that are already done")
     b.add_argument("--timeout", type=float, metavar="SECONDS",
                    help="stop a mesh after this long (default 600; 0: no limit)")

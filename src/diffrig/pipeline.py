@@ -98,7 +98,8 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
     where = m.path or "<mesh>"
     orient = m.report.orientation if m.report else None
-    if orient is not None and not orient.ok and not fix_orientation:
+    reoriented = not np.allclose(m.rotation, np.eye(3))  # a Mesh loaded with fix_orientation
+    if orient is not None and not orient.ok and not fix_orientation and not reoriented:
         raise RigError(where, orient.message + "; rerun with --fix-orientation to rotate it")
     with _timed(timings, "discretize", progress):
         try:
@@ -253,6 +254,8 @@ def write_glb(r: Rig, outdir, animations=()) -> str:
     sk = r.skeleton
     extras = {"timings_s": {k: round(v, 4) for k, v in r.timings_s.items()},
               "diagnostics": r.diagnostics, "skin_method": w.method, "mesh": r.mesh.path}
+    if not np.allclose(r.mesh.rotation, np.eye(3)):  # rigged with fix_orientation: animate needs it
+        extras["upright_rotation"] = np.asarray(r.mesh.rotation).tolist()
     os.makedirs(outdir, exist_ok=True)
     path = os.path.join(outdir, "character.glb")
     return _write(path, r.mesh.to_input(r.mesh.vertices), r.mesh.faces, sk.names, sk.parents,
@@ -313,7 +316,7 @@ def animate(outdir, clips, *, user_map=None, in_place: bool = False, frames=None
             name += "_"
         names.add(name)
         res = retarget(target, motion, name=name, user_map=user_map, in_place=in_place, method=method)
-        anims.append(res.to_animation())
+        anims.append(res.to_animation(target.upright))
         if bvh_out is not None:
             os.makedirs(bvh_out, exist_ok=True)
             write_bvh(os.path.join(bvh_out, name + ".bvh"), res.to_motion(target))

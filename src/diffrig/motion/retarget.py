@@ -46,13 +46,17 @@ FRAME_BUCKET = 256
 
 @dataclass(frozen=True)
 class Target:
-    """The character: joint tree at its bind pose, its floor height and standing height (mesh units)."""
+    """The character: joint tree at its bind pose, its floor height and standing height (mesh units),
+    all in an upright frame (+Y up, facing +Z). upright: the rotation from the character file's
+    frame to that one (identity unless the mesh was rigged with fix_orientation); `file_frame`
+    maps a result back."""
 
     names: tuple[str, ...]
     parents: tuple[int, ...]
     positions: np.ndarray
     floor: float
     height: float
+    upright: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     @property
     def offsets(self) -> np.ndarray:
@@ -61,18 +65,25 @@ class Target:
 
     @classmethod
     def from_rig(cls, rig) -> "Target":
-        """From a `diffrig.Rig` (skeleton in the mesh's input coordinates)."""
-        y = rig.mesh.to_input(rig.mesh.vertices)[:, 1]
+        """From a `diffrig.Rig` (skeleton in the mesh's input coordinates, turned upright if the
+        mesh was rigged with fix_orientation)."""
+        r = np.asarray(rig.mesh.rotation, np.float64)
+        y = (rig.mesh.to_input(rig.mesh.vertices) @ r.T)[:, 1]
         sk = rig.skeleton
-        return cls(tuple(sk.names), tuple(sk.parents), np.asarray(sk.positions, np.float64),
-                   float(y.min()), float(np.ptp(y)))
+        return cls(tuple(sk.names), tuple(sk.parents), np.asarray(sk.positions, np.float64) @ r.T,
+                   float(y.min()), float(np.ptp(y)), r)
 
     @classmethod
     def from_glb(cls, data: dict) -> "Target":
-        """From `diffrig.export.read_glb`'s dict: skeleton, and floor/height from the mesh."""
-        y = np.asarray(data["vertices"])[:, 1]
+        """From `diffrig.export.read_glb`'s dict: skeleton, and floor/height from the mesh; a
+        character rigged with fix_orientation carries its rotation to upright in the extras
+        (``upright_rotation``), and is turned upright here."""
+        r = np.asarray((data.get("extras") or {}).get("upright_rotation", np.eye(3)), np.float64)
+        if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6):
+            raise ValueError("extras.diffrig.upright_rotation is not a 3×3 rotation")
+        y = (np.asarray(data["vertices"], np.float64) @ r.T)[:, 1]
         return cls(tuple(data["names"]), tuple(int(p) for p in data["parents"]),
-                   np.asarray(data["positions"], np.float64), float(y.min()), float(np.ptp(y)))
+                   np.asarray(data["positions"], np.float64) @ r.T, float(y.min()), float(np.ptp(y)), r)
 
 
 @dataclass(frozen=True)
@@ -96,13 +107,20 @@ class Retargeted:
 
         return forward_kinematics_np(self.parents, target.offsets, self.rotations, self.root)[0]
 
-    def to_animation(self):
-        """A `diffrig.export.Animation` (quaternions x, y, z, w; times from 0)."""
+    def to_animation(self, upright=None):
+        """A `diffrig.export.Animation` (quaternions x, y, z, w; times from 0). upright: the
+        target's `Target.upright`; the tracks are then expressed in the character file's frame
+        (each rotation conjugated, the root path rotated back)."""
         from ..export import Animation
         from .bvh import matrix_to_quaternion
 
+        rot, root = self.rotations, self.root
+        if upright is not None and not np.allclose(upright, np.eye(3)):
+            r = np.asarray(upright, np.float64)
+            rot = np.einsum("ba,fjbc,cd->fjad", r, rot, r)  # Rᵀ Q R
+            root = root @ r
         times = np.arange(len(self.root)) * self.frame_time
-        return Animation(self.name, times, matrix_to_quaternion(self.rotations), self.root)
+        return Animation(self.name, times, matrix_to_quaternion(rot), root)
 
     def to_motion(self, target: Target):
         """A `Motion` on the target skeleton (for `write_bvh`), in target units."""
