@@ -191,3 +191,39 @@ def test_ahead_of_time_solve_matches_the_jitted_one(small_problem, refined, tmp_
     artifact.write_bytes(b"not an export")
     bad = refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
     np.testing.assert_allclose(bad.positions, refined.positions, atol=1e-6)
+
+
+def test_calibration_leaves_knees_alone_in_a_skirt():
+    """One loop around both legs (a skirt with no legs modelled inside) is not a limb section: the
+    knees stay where the refinement put them. The same knees in two separate leg tubes are centred
+    in them. (Synthetic boxes around the default template's legs.)"""
+    import trimesh
+
+    from diffrig.discretize import depth_grid
+    from diffrig.skeleton import humanoid
+
+    sk = humanoid()
+    x = np.array(sk.positions, np.float64)
+    legs = [sk.index(n) for n in ("left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle")]
+    lo, hi = x[legs].min(0), x[legs].max(0)
+    knees = [sk.index("left_knee"), sk.index("right_knee")]
+    x[knees, 2] += 0.02  # off the legs' centre line
+    width = 0.6 * (x[knees[0], 0] - x[knees[1], 0])
+
+    def calibrated(boxes):
+        parts = [trimesh.creation.box(bounds=b) for b in boxes]
+        mesh = trimesh.util.concatenate(parts)
+        v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        grid, _, _ = depth_grid(v, f, 64)
+        return refine.calibrate(x, sk, v, f, grid.depth_at)
+
+    skirt = calibrated([[[lo[0] - 0.1, lo[1] - 0.05, lo[2] - 0.1], [hi[0] + 0.1, hi[1] + 0.05, hi[2] + 0.1]]])
+    np.testing.assert_array_equal(skirt[knees], x[knees])
+    tubes = [[[x[k, 0] - width / 2, lo[1] - 0.05, lo[2] - 0.06], [x[k, 0] + width / 2, hi[1] + 0.05, hi[2] + 0.06]]
+             for k in knees]
+    apart = calibrated(tubes)
+    centre_z = 0.5 * (lo[2] + hi[2])
+    for k, box in zip(knees, tubes):
+        # centred across the tube (the learned offset moves it a fraction of the section's radius)
+        assert abs(apart[k, 2] - centre_z) < abs(x[k, 2] - centre_z)
+        assert box[0][0] < apart[k, 0] < box[1][0]

@@ -497,7 +497,8 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
     put them (see SECTION_OFFSETS): limb joints to their cross-section's centroid plus the learned
     offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
     computed from the refined positions. A limb joint whose section does not enclose it (open or odd
-    meshes) is left alone; a move that would bring a joint within a quarter of its depth of the
+    meshes), or whose section is also its mirror joint's (one loop around both legs: a skirt), is
+    left alone; a move that would bring a joint within a quarter of its depth of the
     surface is shortened (thin low-poly limbs). Templates without such names are unchanged."""
     from .mesh import enclosing_section
 
@@ -511,18 +512,26 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
             sec = enclosing_section(vertices, faces, x0[j], np.array([0.0, 1.0, 0.0]))
             if sec is not None:
                 x[j] = _inside_step(x0[j], sec.centroid - x0[j], depth_at)
-    for side, sx in (("left_", 1.0), ("right_", -1.0)):
-        mirror = np.array([sx, 1.0, 1.0])
-        for key, ((a, b), off) in sections.items():
-            if not {side + key, side + a, side + b} <= names:
-                continue
-            j = sk.index(side + key)
-            chord = x0[sk.index(side + b)] - x0[sk.index(side + a)]
-            sec = enclosing_section(vertices, faces, x0[j], chord)
-            if sec is None:
-                continue
+    sides = (("left_", 1.0), ("right_", -1.0))
+    for key, ((a, b), off) in sections.items():
+        found = {}
+        for side, sx in sides:
+            if {side + key, side + a, side + b} <= names:
+                j = sk.index(side + key)
+                chord = x0[sk.index(side + b)] - x0[sk.index(side + a)]
+                sec = enclosing_section(vertices, faces, x0[j], chord)
+                if sec is not None:
+                    found[side] = (j, chord, sx, sec)
+        if len(found) == 2:
+            (_, _, _, sl), (_, _, _, sr) = found.values()
+            if np.linalg.norm(sl.centroid - sr.centroid) < 0.5 * min(sl.radius, sr.radius):
+                continue  # one loop around both (legs in a skirt, knees together): no limb section
+        for j, chord, sx, sec in found.values():
+            mirror = np.array([sx, 1.0, 1.0])
             step = sec.centroid - x0[j] + mirror * (_limb_frame(chord, sx).T @ (np.array(off) * sec.radius))
             x[j] = _inside_step(x0[j], step, depth_at)
+    for side, sx in sides:
+        mirror = np.array([sx, 1.0, 1.0])
         for key, off in heights.items():
             if side + key in names:
                 j = sk.index(side + key)
