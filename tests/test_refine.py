@@ -196,7 +196,8 @@ def test_ahead_of_time_solve_matches_the_jitted_one(small_problem, refined, tmp_
 def test_calibration_leaves_knees_alone_in_a_skirt():
     """One loop around both legs (a skirt with no legs modelled inside) is not a limb section: the
     knees stay where the refinement put them. The same knees in two separate leg tubes are centred
-    in them. (Synthetic boxes around the default template's legs.)"""
+    in them, unless a tube reaches across the body's midline. (Synthetic boxes around the default
+    template's legs.)"""
     import trimesh
 
     from diffrig.discretize import depth_grid
@@ -227,3 +228,9 @@ def test_calibration_leaves_knees_alone_in_a_skirt():
         # centred across the tube (the learned offset moves it a fraction of the section's radius)
         assert abs(apart[k, 2] - centre_z) < abs(x[k, 2] - centre_z)
         assert box[0][0] < apart[k, 0] < box[1][0]
+    # the left leg's tube widened across the midline (a leg merged with the body): its section's
+    # centroid lies towards the midline, so that knee stays; the right one is still centred
+    merged = [[[x[sk.index("hips"), 0] - 0.1, tubes[0][0][1], tubes[0][0][2]], tubes[0][1]], tubes[1]]
+    one = calibrated(merged)
+    np.testing.assert_array_equal(one[knees[0]], x[knees[0]])
+    np.testing.assert_allclose(one[knees[1]], apart[knees[1]], atol=1e-9)

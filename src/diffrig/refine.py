@@ -497,8 +497,8 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
     put them (see SECTION_OFFSETS): limb joints to their cross-section's centroid plus the learned
     offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
     computed from the refined positions. A limb joint whose section does not enclose it (open or odd
-    meshes), or whose section is also its mirror joint's (one loop around both legs: a skirt), is
-    left alone; a move that would bring a joint within a quarter of its depth of the
+    meshes), whose section is also its mirror joint's (one loop around both legs: a skirt) or lies
+    towards the body's midline (an arm against the torso), is left alone; a move that would bring a joint within a quarter of its depth of the
     surface is shortened (thin low-poly limbs). Templates without such names are unchanged."""
     from .mesh import enclosing_section
 
@@ -513,6 +513,7 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
             if sec is not None:
                 x[j] = _inside_step(x0[j], sec.centroid - x0[j], depth_at)
     sides = (("left_", 1.0), ("right_", -1.0))
+    mid = float(x0[sk.index("hips"), 0]) if "hips" in names else 0.0
     for key, ((a, b), off) in sections.items():
         found = {}
         for side, sx in sides:
@@ -520,7 +521,9 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
                 j = sk.index(side + key)
                 chord = x0[sk.index(side + b)] - x0[sk.index(side + a)]
                 sec = enclosing_section(vertices, faces, x0[j], chord)
-                if sec is not None:
+                # a limb's section stays on the limb's side of the body; one whose centroid is near
+                # the midline also holds the torso or the other limb (an arm resting on the hip)
+                if sec is not None and abs(sec.centroid[0] - mid) >= 0.5 * abs(x0[j, 0] - mid):
                     found[side] = (j, chord, sx, sec)
         if len(found) == 2:
             (_, _, _, sl), (_, _, _, sr) = found.values()
