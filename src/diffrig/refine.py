@@ -17,6 +17,9 @@ squared norm (`energy(y, args)`). Summed over bones (10 samples each) and joints
 - mirror: mirrored joints are reflections of each other across the sagittal plane and central joints
   lie on it (rest poses are symmetric; set w_mirror = 0 for an asymmetric pose).
 
+After the solve, `calibrate` moves the landmark joints to where rig makers put them (limb joints to
+their cross-section's centroid plus learned offsets), in numpy, outside the differentiated solve.
+
 Leaf joints (tips on the surface) are held fixed; the unknowns `y` are the other joints. Because the
 solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined joints with
 respect to `RefineParams` (template positions, term weights) is the implicit-function-theorem
@@ -470,8 +473,9 @@ def _aot_solve(cache: Path, params, data, y0, max_steps: int):
 # (along the chord, forward, lateral; the character's left side, mirrored for the right). Elbows sit
 # back and towards the shoulder, ankles behind the shin's centre. Shoulders (humerus heads, inside
 # the torso, no limb section): a fixed offset from the refined joint in units of the mesh height.
-# Hips were tried and made the held-out error worse, so they are not corrected. Measured effect in
-# benchmarks/bench_rig.py and the README.
+# The root (hips) is centred in the pelvis's horizontal section, with no offset. The hip joints
+# (thigh heads) were tried and every correction made the held-out error worse, so they are left
+# alone. Measured effect in benchmarks/bench_rig.py and the README.
 SECTION_OFFSETS = {
     "knee": (("hip", "ankle"), (-0.098, 0.155, -0.043)),
     "elbow": (("shoulder", "wrist"), (-0.756, -0.543, -0.006)),
@@ -498,8 +502,10 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
     offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
     computed from the refined positions. A limb joint whose section does not enclose it (open or odd
     meshes), whose section is also its mirror joint's (one loop around both legs: a skirt) or lies
-    towards the body's midline (an arm against the torso), is left alone; a move that would bring a joint within a quarter of its depth of the
-    surface is shortened (thin low-poly limbs). Templates without such names are unchanged."""
+    towards the body's midline (an arm against the torso), is left alone; a move that would bring
+    a joint within a quarter of its depth of the surface is shortened (thin low-poly limbs). The
+    hips are moved to the centroid of their horizontal section. Templates without such names are
+    unchanged."""
     from .mesh import enclosing_section
 
     x0 = np.asarray(positions, np.float64)
