@@ -248,8 +248,8 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
     point = np.asarray(point, np.float64)
     n = np.asarray(normal, np.float64)
     n = n / np.linalg.norm(n)
-    side = (v - point) @ n > 0
     s = (v - point) @ n
+    side = s > 0
     crossed = side[f].any(1) & ~side[f].all(1)
     fc = f[crossed]
     if not len(fc):

@@ -129,7 +129,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         with _timed(timings, "refine", progress):
             r = refine_mod.refine(d, template, positions, m.vertices, m.faces)
             positions = refine_mod.calibrate(r.positions, template, m.vertices, m.faces,
-                                                  d.grid.depth_at)
+                                             d.grid.depth_at)
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
     sk = template.with_positions(m.to_input(positions))
