@@ -48,8 +48,8 @@ FRAME_BUCKET = 256
 class Target:
     """The character: joint tree at its bind pose, its floor height and standing height (mesh units),
     all in an upright frame (+Y up, facing +Z). upright: the rotation from the character file's
-    frame to that one (identity unless the mesh was rigged with fix_orientation); `file_frame`
-    maps a result back."""
+    frame to that one (identity unless the mesh was rigged with fix_orientation);
+    `Retargeted.to_animation(target.upright)` writes a result back in the file's frame."""
 
     names: tuple[str, ...]
     parents: tuple[int, ...]
