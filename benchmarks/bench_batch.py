@@ -166,8 +166,8 @@ def markdown(report: dict) -> str:
         f"with distinct bytes), skin `{s['method']}`, workers {s['workers']}, one fresh LocalCluster and "
         f"OUTDIR per run; {report['machine']['cpus']} CPUs; load average before/after "
         f"{report['load_before']} / {report['load_after']}.", "",
-        "The machine's 2 cores are shared with other agents working at the same time: the numbers are "
-        "noisy (a few tens of %), compare them only within this file.", "",
+        "The numbers on this 2-core VM are noisy (a few tens of %: its speed varies with other load on "
+        "the host), compare them only within this file.", "",
         "| workers | tasks | failed | total s | first result s | meshes/min (total) | meshes/min (steady) "
         "| mean task wall s | mean rig s | write+thumbnail s | in-task overhead s | rig process start s |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
