@@ -79,3 +79,40 @@ def test_joints_inside_and_leaves_on_surface(problem):
             gap = np.linalg.norm(m.vertices - e.positions[j], axis=1).min()
             assert gap < 1e-9, n
             assert abs(depth[j]) < 2 * h, n
+
+
+def test_pair_terms_batched_over_parents_match_one_parent_at_a_time(small_problem):
+    """`pair_block` over several parent spheres gives, row by row, what one parent at a time gives,
+    for every reduced joint; and the leaf-extremity term matches a plain loop over candidates."""
+    from diffrig.embed import WEIGHTS, _Problem, _unit
+
+    p = small_problem
+    prob = _Problem(p.disc, p.skeleton, reduce(p.skeleton))
+    c, r = p.disc.centers, p.disc.radii
+    sps = np.array([0, 3, 7, len(c) // 2, len(c) - 1])
+    leaves, flagged = 0, 0
+    for k in range(1, len(prob.red.joints)):
+        block = prob.pair_block(k, sps)
+        for i, sp in enumerate(sps):
+            one = prob.pair_block(k, np.array([sp]))
+            np.testing.assert_array_equal(block["total"][i], one["total"][0])
+            for name, term in block["terms"].items():
+                np.testing.assert_array_equal(term[i], one["terms"][name][0], err_msg=name)
+        if p.skeleton.children[prob.red.joints[k]]:
+            continue
+        leaves += 1
+        for i, sp in enumerate(sps):
+            nodes = block["nodes"][i]
+            ref = np.zeros(len(prob.cands[k]))
+            for ci, s in enumerate(prob.cands[k]):
+                path = nodes[ci][nodes[ci] >= 0]
+                if not len(path) or s == sp:
+                    continue
+                inc = _unit(c[s] - c[path[-2] if len(path) > 1 else path[0]])
+                nb = np.array(prob.adj[s], int)
+                if len(nb):
+                    ref[ci] = float(((r[nb] >= 0.5 * r[s]) & ((_unit(c[nb] - c[s]) @ inc) > 0.8)).any())
+            np.testing.assert_allclose(block["terms"]["leaf_extremity"][i], WEIGHTS["leaf_extremity"] * ref)
+            flagged += int((ref > 0).sum())
+    assert leaves >= 4  # hands, feet (and the head) are leaves of the reduced skeleton
+    assert flagged > 0  # the comparison saw the term switched on

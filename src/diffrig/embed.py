@@ -13,7 +13,9 @@ Changes against Pinocchio:
 - a leaf is placed at its extremity's surface tip, not at the sphere centre;
 - shapes without two separate, thin legs are refused as not humanoid (`humanoid_problem`).
 
-All penalties are computed for all candidates of a joint at once (vectorised over spheres).
+All penalties are computed for all candidates of a joint at once (vectorised over spheres), and the
+lower bounds of a joint's children for every candidate of an expanded state in one block
+(vectorised over parent spheres too).
 """
 
 from __future__ import annotations
@@ -102,6 +104,10 @@ class _Problem:
         for i, j in disc.edges:
             self.adj[i].append(j)
             self.adj[j].append(i)
+        width = max([len(a) for a in self.adj] + [1])
+        self.adj_pad = np.full((self.n, width), -1, np.int64)  # neighbours, -1 padded
+        for i, a in enumerate(self.adj):
+            self.adj_pad[i, :len(a)] = a
         self._pair_cache: dict = {}
         self._path_cache: dict = {}
         self._lb_cache: dict = {}
@@ -125,15 +131,22 @@ class _Problem:
     def paths_from(self, a: int, targets: np.ndarray) -> np.ndarray:
         """Shortest paths from sphere a to every target at once: (n_targets, L) node matrix, a first,
         padded with -1 after each target (unreachable targets give a row of -1)."""
-        pred = self.d.pred[a]
-        cur = targets.astype(np.int64).copy()
-        cur[~np.isfinite(self.d.dist[a, targets])] = -1
+        targets = np.asarray(targets, np.int64)
+        return self.paths_between(np.full(len(targets), a, np.int64), targets)
+
+    def paths_between(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Shortest paths from sources[i] to targets[i] for every i at once: (n, L) node matrix,
+        the source first, padded with -1 after the target (a row of -1 where unreachable)."""
+        pred = self.d.pred
+        a = np.asarray(sources, np.int64)
+        cur = np.asarray(targets, np.int64).copy()
+        cur[~np.isfinite(self.d.dist[a, cur])] = -1
         steps = [cur.copy()]
         while True:
             live = (cur >= 0) & (cur != a)
             if not live.any():
                 break
-            nxt = np.where(live, pred[np.maximum(cur, 0)], -1)
+            nxt = np.where(live, pred[a, np.maximum(cur, 0)], -1)
             cur = np.where(live, nxt, -1)
             steps.append(cur.copy())
         rev = np.stack(steps, axis=1)  # target first, then towards a, -1 after a
@@ -166,78 +179,109 @@ class _Problem:
         return p0 + w[..., None] * (p1 - p0)
 
     # ------------------------------------------------------------------ parent-only terms
-    def pair_terms(self, k: int, sp: int) -> dict:
-        """Weighted terms of placing reduced joint k at each candidate, given only its parent's sphere."""
-        key = (k, sp)
-        hit = self._pair_cache.get(key)
-        if hit is not None:
-            return hit
+    def pair_block(self, k: int, sps: np.ndarray) -> dict:
+        """Weighted terms of placing reduced joint k at each candidate, given only its parent's
+        sphere, for several parent spheres at once: "total" and each of "terms" are (S, C) for
+        S = len(sps) parents and C candidates; "nodes": (S, C, L) the paths from parent to
+        candidate (parent first, -1 padded)."""
         d, cand = self.d, self.cands[k]
         c, r = d.centers, d.radii
+        sps = np.asarray(sps, np.int64)
+        S, C = len(sps), len(cand)
         p = self.red.parents[k]
         t_vec = self.tpl[self.red.joints[k]] - self.tpl[self.red.joints[p]]
         chain = self.red.chains[k]
         t_len = np.linalg.norm(np.diff(self.tpl[list(chain)], axis=0), axis=1).sum()
-        g = d.dist[sp, cand]
+        g = d.dist[sps[:, None], cand[None, :]]
         reach = np.isfinite(g)
         out = {}
         # 1 short bones
-        ratio = t_len / (np.where(reach, g, 1.0) + 0.7 * (r[sp] + r[cand]))
+        ratio = t_len / (np.where(reach, g, 1.0) + 0.7 * (r[sps][:, None] + r[cand][None, :]))
         sb = np.clip((2 * (ratio - 0.5)) ** 3, 0, 27)
         sb = np.where(ratio > 2, REJECT, sb)
         out["short_bones"] = WEIGHTS["short_bones"] * sb
         # 2 orientation vs parent
-        e = c[cand] - c[sp]
+        e = c[cand][None, :, :] - c[sps][:, None, :]
         dot = _unit(e) @ _unit(t_vec)
         o = 0.5 * np.maximum(0, (4 * (1 - dot)) ** 2 - 0.1)
         o = np.where(dot < 0, REJECT, o)
-        o = np.where(np.linalg.norm(e, axis=1) < 1e-12, 0.0, o)
+        o = np.where(np.linalg.norm(e, axis=-1) < 1e-12, 0.0, o)
         out["orientation"] = WEIGHTS["orientation"] * o
         # 5 feet lowest
-        out["feet"] = (WEIGHTS["feet"] * (c[cand, 1] - r[cand] - self.lowest) / self.scale_h
-                       if k in self.feet else np.zeros(len(cand)))
+        feet = ((c[cand, 1] - r[cand] - self.lowest) / self.scale_h if k in self.feet
+                else np.zeros(C))
+        out["feet"] = WEIGHTS["feet"] * np.broadcast_to(feet, (S, C))
         # 6 zero length
-        out["zero_length"] = WEIGHTS["zero_length"] * (cand == sp).astype(float)
+        out["zero_length"] = WEIGHTS["zero_length"] * (cand[None, :] == sps[:, None]).astype(float)
         # 7 bone orientation of the chain's sub-bones, placed along the path
         fr = self.chain_fractions(k)
         t_sub = np.diff(self.tpl[list(chain)], axis=0)
-        nodes = self.paths_from(sp, cand)  # (n_cand, L), sp first, -1 padded
+        nodes = self.paths_between(np.repeat(sps, C), np.tile(cand, S))  # (S·C, L)
         valid = nodes >= 0
-        mem = np.full((len(cand), self.n), -1, np.int32)
-        rows = np.repeat(np.arange(len(cand)), nodes.shape[1])
-        cols = np.tile(np.arange(nodes.shape[1]), len(cand))
-        ok = valid.ravel()
-        mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
-        pts = self.along_paths(nodes, fr)  # (n_cand, len(fr), 3)
+        pts = self.along_paths(nodes, fr)  # (S·C, len(fr), 3)
         sub = np.diff(pts, axis=1)
         dt = (_unit(sub) * _unit(t_sub)[None]).sum(-1)
         gfac = 1 + np.clip(-dt, 0, 0.5) * 10
         ln2 = (sub ** 2).sum(-1) / self.scale_h ** 2
-        bo = (ln2 * 50 * ((1 - dt) * gfac) ** 2).sum(1) if len(t_sub) > 1 else np.zeros(len(cand))
-        bo = np.where(reach, bo, 0.0)
-        out["bone_orientation"] = WEIGHTS["bone_orientation"] * bo
+        bo = (ln2 * 50 * ((1 - dt) * gfac) ** 2).sum(1) if len(t_sub) > 1 else np.zeros(S * C)
+        out["bone_orientation"] = WEIGHTS["bone_orientation"] * np.where(reach, bo.reshape(S, C), 0.0)
         # 8 leaf at an extremity: no neighbour continues the leaf's direction
-        le = np.zeros(len(cand))
+        le = np.zeros(S * C)
         if not self.sk.children[self.red.joints[k]]:
             length = valid.sum(1)
-            prev = nodes[np.arange(len(cand)), np.maximum(length - 2, 0)]
-            inc = _unit(c[cand] - c[prev])
-            for ci, s in enumerate(cand):
-                if not reach[ci] or s == sp:
-                    continue
-                nb = np.array(self.adj[s], int)
-                if len(nb):
-                    cont = (r[nb] >= 0.5 * r[s]) & ((_unit(c[nb] - c[s]) @ inc[ci]) > 0.8)
-                    le[ci] = float(cont.any())
-        out["leaf_extremity"] = WEIGHTS["leaf_extremity"] * le
+            prev = nodes[np.arange(S * C), np.maximum(length - 2, 0)]
+            s_all = np.tile(cand, S)
+            inc = _unit(c[s_all] - c[prev])
+            nb = self.adj_pad[s_all]  # (S·C, D)
+            real = nb >= 0
+            nbs = np.maximum(nb, 0)
+            cont = (real & (r[nbs] >= 0.5 * r[s_all][:, None])
+                    & ((_unit(c[nbs] - c[s_all][:, None]) * inc[:, None]).sum(-1) > 0.8))
+            le = cont.any(1).astype(float)
+            le[~reach.ravel() | (s_all == np.repeat(sps, C))] = 0.0
+        out["leaf_extremity"] = WEIGHTS["leaf_extremity"] * le.reshape(S, C)
         unreachable = np.where(reach, 0.0, REJECT)
         total = sum(out.values()) + unreachable
         # a single weighted term above 1 rejects the candidate
         worst = np.max(np.stack(list(out.values())), axis=0)
         total = np.where(worst > 1, REJECT, total)
-        res = {"total": total, "terms": out, "membership": mem}
+        return {"total": total, "terms": out, "nodes": nodes.reshape(S, C, -1)}
+
+    def pair_terms(self, k: int, sp: int) -> dict:
+        """`pair_block` for one parent sphere, with each candidate path's membership: (C, n) the
+        position of each sphere along the path from sp (-1 if not on it)."""
+        key = (k, sp)
+        hit = self._pair_cache.get(key)
+        if hit is not None:
+            return hit
+        block = self.pair_block(k, np.array([sp]))
+        nodes = block["nodes"][0]
+        n_cand = len(self.cands[k])
+        valid = nodes >= 0
+        mem = np.full((n_cand, self.n), -1, np.int32)
+        rows = np.repeat(np.arange(n_cand), nodes.shape[1])
+        cols = np.tile(np.arange(nodes.shape[1]), n_cand)
+        ok = valid.ravel()
+        mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
+        res = {"total": block["total"][0], "terms": {t: v[0] for t, v in block["terms"].items()},
+               "membership": mem}
         self._pair_cache[key] = res
+        self._lb_cache.setdefault(key, float(res["total"].min()) if n_cand else REJECT)
         return res
+
+    def lower_bounds(self, k: int, sps) -> None:
+        """Fill the lower-bound cache of joint k for every parent sphere in sps (one `pair_block`
+        for those not yet known)."""
+        todo = np.unique([s for s in np.asarray(sps, np.int64).tolist() if (k, s) not in self._lb_cache])
+        if not len(todo):
+            return
+        if not len(self.cands[k]):
+            for s in todo:
+                self._lb_cache[(k, int(s))] = REJECT
+            return
+        low = self.pair_block(k, todo)["total"].min(axis=1)
+        for s, v in zip(todo.tolist(), low.tolist()):
+            self._lb_cache[(k, s)] = v
 
     @property
     def scale_h(self) -> float:
@@ -299,11 +343,10 @@ class _Problem:
         return extra
 
     def lower_bound(self, k: int, sp: int) -> float:
-        key = (k, sp)
-        lb = self._lb_cache.get(key)
+        lb = self._lb_cache.get((k, sp))
         if lb is None:
-            t = self.pair_terms(k, sp)["total"]
-            lb = self._lb_cache[key] = float(t.min()) if len(t) else REJECT
+            self.lower_bounds(k, [sp])
+            lb = self._lb_cache[(k, sp)]
         return lb
 
 
@@ -332,6 +375,9 @@ def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expans
         pt = prob.pair_terms(m, placed[red.parents[m]])
         total = pt["total"] + prob.state_terms(m, placed, pt)
         ok = np.flatnonzero(np.isfinite(total) & (cost + total < threshold))
+        for j in range(m + 1, K):
+            if red.parents[j] == m:  # its parent sphere is the candidate: one batch for all of them
+                prob.lower_bounds(j, prob.cands[m][ok])
         for ci in ok:
             new = placed + (int(prob.cands[m][ci]),)
             g = cost + float(total[ci])
