@@ -26,6 +26,11 @@ def _enable_compilation_cache() -> None:
     os.environ.setdefault("DIFFRIG_AOT_CACHE", cache.rstrip(os.sep) + "-aot")
 
 
+def _fix_orientation_argument(p) -> None:
+    p.add_argument("--fix-orientation", action="store_true",
+                   help="rotate a mesh that lies down or faces away to +Y up, facing +Z")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffrig", description="Differentiable automatic rigging of humanoid meshes.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -37,8 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--out", metavar="OUTDIR", required=True, help="output folder")
     r.add_argument("--template", metavar="JSON", help="custom skeleton template (Skeleton.to_dict format, "
                                                         "or a rig.json / RigNet rig)")
-    r.add_argument("--fix-orientation", action="store_true",
-                   help="rotate a mesh that lies down or faces away to +Y up, facing +Z")
+    _fix_orientation_argument(r)
     r.add_argument("--no-refine", action="store_true", help="skip the continuous (JAX) refinement")
     _skin_arguments(r)
     s = sub.add_parser("skin", help="skin a given skeleton (no embedding) and write the same outputs as rig",
@@ -48,8 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("mesh", metavar="MESH")
     s.add_argument("--skeleton", metavar="RIG", required=True, help="the skeleton to skin")
     s.add_argument("-o", "--out", metavar="OUTDIR", required=True, help="output folder")
-    s.add_argument("--fix-orientation", action="store_true",
-                   help="rotate a mesh that lies down or faces away to +Y up, facing +Z")
+    _fix_orientation_argument(s)
     _skin_arguments(s)
     a = sub.add_parser("animate", help="retarget BVH clips onto OUTDIR/character.glb (one animation each)",
                        description="Retarget each BVH clip (any naming convention, units and up axis) onto "
@@ -98,8 +101,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="use a running Dask scheduler, e.g. tcp://host:8786")
     b.add_argument("--method", choices=("heat", "fitted", "nearest"), default="heat", help="skin weights")
-    b.add_argument("--fix-orientation", action="store_true",
-                   help="rotate meshes that lie down or face away to +Y up, facing +Z")
+    _fix_orientation_argument(b)
     b.add_argument("--force", action="store_true", help="redo meshes that are already done")
     b.add_argument("--timeout", type=float, metavar="SECONDS",
                    help="stop a mesh after this long (default 600; 0: no limit)")
