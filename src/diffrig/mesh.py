@@ -105,6 +105,11 @@ class Mesh:
     def input_height(self) -> float:
         return self.height / self.scale
 
+    @property
+    def reoriented(self) -> bool:
+        """True if the input was rotated upright (loaded with fix_orientation)."""
+        return not np.allclose(self.rotation, np.eye(3))
+
 
 # ----------------------------------------------------------------------------------------- loading
 

@@ -98,8 +98,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
     where = m.path or "<mesh>"
     orient = m.report.orientation if m.report else None
-    reoriented = not np.allclose(m.rotation, np.eye(3))  # a Mesh loaded with fix_orientation
-    if orient is not None and not orient.ok and not fix_orientation and not reoriented:
+    if orient is not None and not orient.ok and not fix_orientation and not m.reoriented:
         raise RigError(where, orient.message + "; rerun with --fix-orientation to rotate it")
     with _timed(timings, "discretize", progress):
         try:
@@ -254,7 +253,7 @@ def write_glb(r: Rig, outdir, animations=()) -> str:
     sk = r.skeleton
     extras = {"timings_s": {k: round(v, 4) for k, v in r.timings_s.items()},
               "diagnostics": r.diagnostics, "skin_method": w.method, "mesh": r.mesh.path}
-    if not np.allclose(r.mesh.rotation, np.eye(3)):  # rigged with fix_orientation: animate needs it
+    if r.mesh.reoriented:  # rigged with fix_orientation: animate needs the rotation
         extras["upright_rotation"] = np.asarray(r.mesh.rotation).tolist()
     os.makedirs(outdir, exist_ok=True)
     path = os.path.join(outdir, "character.glb")

@@ -67,11 +67,9 @@ class Target:
     def from_rig(cls, rig) -> "Target":
         """From a `diffrig.Rig` (skeleton in the mesh's input coordinates, turned upright if the
         mesh was rigged with fix_orientation)."""
-        r = np.asarray(rig.mesh.rotation, np.float64)
-        y = (rig.mesh.to_input(rig.mesh.vertices) @ r.T)[:, 1]
         sk = rig.skeleton
-        return cls(tuple(sk.names), tuple(sk.parents), np.asarray(sk.positions, np.float64) @ r.T,
-                   float(y.min()), float(np.ptp(y)), r)
+        return cls._upright(sk.names, sk.parents, sk.positions, rig.mesh.to_input(rig.mesh.vertices),
+                            rig.mesh.rotation)
 
     @classmethod
     def from_glb(cls, data: dict) -> "Target":
@@ -81,9 +79,16 @@ class Target:
         r = np.asarray((data.get("extras") or {}).get("upright_rotation", np.eye(3)), np.float64)
         if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6):
             raise ValueError("extras.diffrig.upright_rotation is not a 3×3 rotation")
-        y = (np.asarray(data["vertices"], np.float64) @ r.T)[:, 1]
-        return cls(tuple(data["names"]), tuple(int(p) for p in data["parents"]),
-                   np.asarray(data["positions"], np.float64) @ r.T, float(y.min()), float(np.ptp(y)), r)
+        return cls._upright(data["names"], [int(p) for p in data["parents"]], data["positions"],
+                            data["vertices"], r)
+
+    @classmethod
+    def _upright(cls, names, parents, positions, vertices, rotation) -> "Target":
+        """The target from a skeleton and mesh in the file's frame, turned upright by `rotation`."""
+        r = np.asarray(rotation, np.float64)
+        y = (np.asarray(vertices, np.float64) @ r.T)[:, 1]
+        return cls(tuple(names), tuple(parents), np.asarray(positions, np.float64) @ r.T,
+                   float(y.min()), float(np.ptp(y)), r)
 
 
 @dataclass(frozen=True)
