@@ -15,6 +15,11 @@ rig) is skinned, so that only skinning is compared:
 - stretch: the fitted objective's own quality measure on the same held-out poses, mean squared
   relative change of squared edge lengths of the skinned mesh (lower = more rigid; the ground
   truth's own value is shown for reference);
+- fitted: as `diffrig skin --method fitted` does it, starting from the shipped skin prior where one
+  names every joint (`mh_base`, learned from mh_base's artist weights: in-sample on mh_base, and the
+  other MakeHuman shapes carry the same weights vertex for vertex, so they test the prior across body
+  shapes, not across artists), and without a prior for comparison; "bone heat + prior" is the prior
+  alone, before the fit;
 - warm time of each method (median of 3 after one warm-up call; bone heat includes the visibility
   field it builds).
 
@@ -127,6 +132,7 @@ def pinocchio_own(name: str, sk, n_vertices: int):
 def bench(name: str, poses: int) -> dict:
     from diffrig import skin as S
     from diffrig.skin import metrics as MT
+    from diffrig.skin.prior import resolve
 
     m, sk, G, vin = ground_truth(name)
     height = float(np.ptp(vin[:, 1]))
@@ -136,11 +142,14 @@ def bench(name: str, poses: int) -> dict:
     first[m.input_to_vertex[::-1]] = np.arange(len(m.input_to_vertex))[::-1]
     faces_in = first[m.faces]
     res: dict = {"vertices": int(len(m.input_to_vertex)), "joints": len(sk), "poses": poses, "methods": {}}
-    for method in ("nearest", "heat", "fitted"):
-        w, t = timed(lambda: S.skin(m, sk, method), runs=1 if method == "fitted" else 3)
-        res["methods"][method] = {**score(w.for_input(m), G, vin, faces_in, T, height), "warm_s": t}
+    for key, method, prior in (("nearest", "nearest", None), ("heat", "heat", None),
+                               ("fitted_no_prior", "fitted", None), ("fitted", "fitted", "auto")):
+        if key == "fitted_no_prior" and resolve("auto", sk.names)[0] is None:
+            continue  # the same as "fitted"
+        w, t = timed(lambda: S.skin(m, sk, method, prior=prior), runs=1 if method == "fitted" else 3)
+        res["methods"][key] = {**score(w.for_input(m), G, vin, faces_in, T, height), "warm_s": t}
         if method == "fitted":
-            res["methods"][method]["fit"] = w.diagnostics["fit"]
+            res["methods"][key]["fit"] = w.diagnostics["fit"]
         if method == "heat":
             res["methods"][method]["leaf_extensions"] = w.diagnostics["leaf_extensions"]
             # what character.glb and weights.npz hold: at most 4 influences (continuous truncation)
@@ -148,6 +157,11 @@ def bench(name: str, poses: int) -> dict:
             W4 = np.zeros_like(G)
             np.add.at(W4, (np.arange(len(W4))[:, None], idx), val)  # unused slots: (joint 0, weight 0)
             res["methods"]["heat_exported"] = score(W4, G, vin, faces_in, T, height)
+            chosen = resolve("auto", sk.names)[0]
+            if chosen is not None:  # the prior alone, before the fit
+                res["prior"] = chosen.name
+                res["methods"]["heat_prior"] = score(chosen.apply(w.matrix, sk.names)[m.input_to_vertex], G, vin,
+                                                     faces_in, T, height)
     res["ground_truth_stretch"] = stretch(vin, faces_in, G, T)
     rel = RIGS[name][2]
     if rel and (PINOCCHIO / rel).exists():
@@ -177,12 +191,23 @@ def render(results: dict) -> str:
     rows = ["| mesh | method | deformation mean / max (%H) | weight L1 | precision / recall | stretch | warm time |",
             "|---|---|---|---|---|---|---|"]
     label = {"nearest": "nearest joint (seed app)", "heat": "bone heat (diffrig)",
-             "heat_exported": "bone heat, ≤ 4 influences (as exported)", "fitted": "fitted (diffrig, ≤ 4 influences)",
+             "heat_exported": "bone heat, ≤ 4 influences (as exported)",
+             "heat_prior": "bone heat + the shipped prior (no fit)",
+             "fitted_no_prior": "fitted without a prior (≤ 4 influences)",
+             "fitted": "fitted (diffrig's default: with the prior where one applies; ≤ 4 influences)",
              "pinocchio_heat_gt_skeleton": "Pinocchio bone heat, same skeleton",
              "pinocchio_own_skeleton": "Pinocchio, its own skeleton (deformation only)"}
     for name, r in results["meshes"].items():
         for k, v in r["methods"].items():
-            rows.append(f"| {name} | {label[k]} | {f(v['mean_pct'])} / {f(v['max_pct'], 2)} | {f(v.get('l1'))} | "
+            what = label[k]
+            if k in ("heat_prior", "fitted") and r.get("prior"):
+                what = what.replace("the shipped prior", f"prior {r['prior']}").replace(
+                    "with the prior where one applies", f"prior {r['prior']}")
+                if name == r["prior"]:
+                    what += ", in-sample: learned here"
+            elif k == "fitted":
+                what = what.replace("with the prior where one applies", "no shipped prior applies")
+            rows.append(f"| {name} | {what} | {f(v['mean_pct'])} / {f(v['max_pct'], 2)} | {f(v.get('l1'))} | "
                         f"{f(v.get('precision'), 2)} / {f(v.get('recall'), 2)} | {f(v.get('stretch'), 4)} | "
                         f"{f(v.get('warm_s'), 2) + ' s' if 'warm_s' in v else '–'} |")
         rows.append(f"| {name} | ground truth | – | – | – | {f(r['ground_truth_stretch'], 4)} | – |")
@@ -190,11 +215,20 @@ def render(results: dict) -> str:
     lines = ["\n".join(rows), "",
              f"Held-out meshes (all but mh_base), mean deformation error: bone heat {s['heat_mean']:.3f} %H, "
              f"fitted {s['fitted_mean']:.3f} %H, nearest joint {s['nearest_mean']:.3f} %H. "
-             f"Fitted / heat = {s['fitted_over_heat']:.2f} (goal ≤ 0.7: "
-             f"{'met' if s['fitted_over_heat'] <= 0.7 else 'missed'}); heat / Pinocchio's heat on the same "
-             f"skeleton: {', '.join(f'{k} {v:.2f}' for k, v in s['heat_over_pinocchio'].items())}. "
-             f"With glTF's 4 influences, as exported, the fitted weights stretch the posed mesh less: "
-             f"{s['stretch_fitted']:.4f} against bone heat's {s['stretch_heat_exported']:.4f} (held-out mean). "
+             "Fitted / bone heat (goal ≤ 0.7), per mesh: "
+             + ", ".join(f"{k} {v:.2f}" for k, v in s["fitted_over_heat_per_mesh"].items())
+             + f"; held-out MakeHuman mean {s['fitted_over_heat_makehuman']:.2f} "
+             f"({'met' if s['fitted_over_heat_makehuman'] <= 0.7 else 'missed'}; their artist weights are "
+             "mh_base's, vertex for vertex, so the prior learned on mh_base is tested across body shapes, not "
+             f"across artists), CesiumMan {s['fitted_over_heat_per_mesh'].get('CesiumMan', float('nan')):.2f} "
+             f"({'met' if s['fitted_over_heat_per_mesh'].get('CesiumMan', 1) <= 0.7 else 'missed'}: no shipped prior "
+             "names its joints). Fitted / Pinocchio's heat on the same skeleton: "
+             + ", ".join(f"{k} {v:.2f}" for k, v in s["fitted_over_pinocchio"].items())
+             + "; bone heat / Pinocchio's heat: "
+             + ", ".join(f"{k} {v:.2f}" for k, v in s["heat_over_pinocchio"].items()) + ". "
+             f"With glTF's 4 influences, as exported, the weights fitted without a prior stretch the posed mesh "
+             f"less: {s['stretch_fitted']:.4f} against bone heat's {s['stretch_heat_exported']:.4f} (held-out "
+             "mean). "
              f"Bone heat warm on 13k-vertex meshes: {s['heat_13k_s']:.2f} s (Pinocchio's attachment stage "
              "0.23–0.46 s). Machine: " + results["machine"] + "."]
     return "\n".join(lines)
@@ -221,16 +255,22 @@ def main(argv=None) -> int:
         results["meshes"][name] = bench(name, args.poses)
     held = [n for n in results["meshes"] if n != "mh_base"] or list(results["meshes"])
     mean = lambda k: statistics.mean(results["meshes"][n]["methods"][k]["mean_pct"] for n in held)
+    ratio = lambda n, a, b: results["meshes"][n]["methods"][a]["mean_pct"] / results["meshes"][n]["methods"][b]["mean_pct"]
     big = [results["meshes"][n]["methods"]["heat"]["warm_s"] for n in results["meshes"]
            if results["meshes"][n]["vertices"] > 10000]
     results["summary"] = {
         "heat_mean": mean("heat"), "fitted_mean": mean("fitted"), "nearest_mean": mean("nearest"),
         "fitted_over_heat": mean("fitted") / mean("heat"),
-        "heat_over_pinocchio": {n: r["methods"]["heat"]["mean_pct"] / r["methods"]["pinocchio_heat_gt_skeleton"]["mean_pct"]
-                                for n, r in results["meshes"].items() if "pinocchio_heat_gt_skeleton" in r["methods"]},
+        "fitted_over_heat_per_mesh": {n: ratio(n, "fitted", "heat") for n in results["meshes"]},
+        "fitted_over_heat_makehuman": statistics.mean(ratio(n, "fitted", "heat") for n in held if n.startswith("mh_"))
+        if any(n.startswith("mh_") for n in held) else float("nan"),
+        "heat_over_pinocchio": {n: ratio(n, "heat", "pinocchio_heat_gt_skeleton") for n, r in results["meshes"].items()
+                                if "pinocchio_heat_gt_skeleton" in r["methods"]},
+        "fitted_over_pinocchio": {n: ratio(n, "fitted", "pinocchio_heat_gt_skeleton") for n, r in results["meshes"].items()
+                                  if "pinocchio_heat_gt_skeleton" in r["methods"]},
         "heat_13k_s": statistics.median(big) if big else float("nan"),
         "stretch_heat_exported": statistics.mean(results["meshes"][n]["methods"]["heat_exported"]["stretch"] for n in held),
-        "stretch_fitted": statistics.mean(results["meshes"][n]["methods"]["fitted"]["stretch"] for n in held),
+        "stretch_fitted": statistics.mean(results["meshes"][n]["methods"].get("fitted_no_prior", results["meshes"][n]["methods"]["fitted"])["stretch"] for n in held),
     }
     from bench_rig import publish
 

@@ -243,6 +243,21 @@ def test_skin_a_given_rig(tmp_path, cli_env):
     assert set(np.unique(Wn)) <= {0.0, 1.0} and not set(np.unique(W)) <= {0.0, 1.0}
 
 
+def test_skin_default_fits_with_the_prior_that_names_the_skeleton(tmp_path, cli_env):
+    """CesiumMan's rig (above) gets bone heat by default; a MakeHuman CMU rig gets the fit that starts
+    from the shipped mh_base prior, the best measured against its artist's weights."""
+    from conftest import shared_file
+
+    mh = "meshes/makehuman/mh_female_young/mh_female_young"
+    out = tmp_path / "out"
+    p = run_cli(["skin", shared_file(mh + ".obj"), "--skeleton", shared_file(mh + "_cmu_mb_rig.txt"), "-o", out,
+                 "--json"], cli_env, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(p.stdout)["skin"] == "fitted"
+    diag = json.loads((out / "rig.json").read_text())["diagnostics"]["skin"]
+    assert diag["method"] == "fitted" and diag["fit"]["prior"]["name"] == "mh_base"
+
+
 @pytest.mark.parametrize("kind", ["missing", "garbage", "json"])
 def test_skin_bad_skeleton_one_line_exit_2(tmp_path, cli_env, small_mesh_path, kind):
     rig = tmp_path / ("rig.json" if kind == "json" else "rig.txt")

@@ -112,9 +112,14 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _skin_arguments(p) -> None:
-    p.add_argument("--method", choices=("nearest", "heat", "fitted"), default="heat",
-                   help="skin weights: nearest (rigid, the seed app's), heat (bone heat; the default, "
-                        "best against ground-truth weights) or fitted (heat refined over sampled poses)")
+    p.add_argument("--method", choices=("nearest", "heat", "fitted"), default=None,
+                   help="skin weights: nearest (rigid, the seed app's), heat (bone heat) or fitted (heat with "
+                        "an example rig's conventions, refined over sampled poses); default: the best measured "
+                        "against artists' weights, fitted where a shipped prior names every joint, else heat")
+    p.add_argument("--prior", metavar="NAME|PATH", default="auto",
+                   help="fitted only: the skin-weight conventions to start from, learned from an example rig "
+                        "(a prior JSON, a shipped prior's name, 'none', or 'auto': a shipped prior that names "
+                        "every joint, e.g. mh_base for MakeHuman's CMU rig; the default)")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary on stdout")
 
 
@@ -172,14 +177,42 @@ def cmd_rig(args) -> int:
             template = load_skeleton(args.template)
         except ValueError as exc:
             return _fail(str(exc))
+    if template is None:
+        from .skeleton import humanoid
+
+        template = humanoid()
+    prior, problem = _prior_argument(args, template.names)
+    if problem:
+        return _fail(problem)
     try:
         with _progress() as update:
             result = rig(args.mesh, template, fix_orientation=args.fix_orientation,
-                         refine=not args.no_refine, skin=args.method, progress=update)
+                         refine=not args.no_refine, skin=args.method, skin_prior=prior, progress=update)
     except (MeshError, RigError) as exc:
         return _fail(str(exc))
     _report(result, write_outputs(result, args.out), args.json)
     return 0
+
+
+def _prior_argument(args, names):
+    """(the --prior to pass on, a one-line problem or None), checked before any work is done; also
+    settles the default --method: fitted where a shipped prior names every joint, else heat."""
+    if args.method is None:
+        from .skin.prior import resolve
+
+        auto = args.prior == "auto" and resolve("auto", names)[0] is not None
+        args.method = "fitted" if auto or args.prior not in ("auto", "none") else "heat"
+    if args.prior in ("auto", "none"):
+        return (None if args.prior == "none" else "auto"), None
+    if args.method != "fitted":
+        return None, f"--prior {args.prior}: a prior only applies to --method fitted"
+    from .skin.prior import load_prior, resolve
+
+    try:
+        return resolve(load_prior(args.prior), names)[0], None
+    except ValueError as exc:
+        msg = str(exc)
+        return None, msg if msg.startswith(args.prior) else f"{args.prior}: {msg}"
 
 
 def cmd_skin(args) -> int:
@@ -196,10 +229,13 @@ def cmd_skin(args) -> int:
         skeleton = load_skeleton(args.skeleton)
     except ValueError as exc:
         return _fail(str(exc))
+    prior, problem = _prior_argument(args, skeleton.names)
+    if problem:
+        return _fail(problem)
     try:
         with _progress() as update:
             result = skin_rig(args.mesh, skeleton, method=args.method, fix_orientation=args.fix_orientation,
-                              progress=update)
+                              prior=prior, progress=update)
     except MeshError as exc:
         return _fail(str(exc))
     _report(result, write_outputs(result, args.out), args.json)

@@ -79,13 +79,14 @@ def _timed(timings: dict, stage: str, progress=None):
 
 def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False,
         refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
-        progress=None) -> Rig:
+        skin_prior="auto", progress=None) -> Rig:
     """Embed a skeleton in a humanoid mesh and skin it.
 
     mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
     (default: `humanoid()`); fix_orientation: rotate a mesh that lies down or faces away into +Y up,
     facing +Z (otherwise such a mesh is refused); refine: run the JAX refinement after the A* search;
-    skin: 'heat', 'fitted', 'nearest' or None (no weights);
+    skin: 'heat', 'fitted', 'nearest' or None (no weights); skin_prior: for 'fitted', the artist's
+    conventions to start from (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
     progress: optional callable receiving each stage's name as it starts.
     Raises MeshError / RigError with one-line messages for user mistakes.
     """
@@ -132,35 +133,36 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
     sk = template.with_positions(m.to_input(positions))
-    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid)
+    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid, prior=skin_prior)
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
 
 
-def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None):
+def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None, prior="auto"):
     if method is None:
         return None
     from . import skin as skin_mod
 
     with _timed(timings, "skin", progress):
-        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid)
+        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid, prior=prior)
     diag["skin"] = w.diagnostics
     return w
 
 
 def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orientation: bool = False,
-             progress=None) -> Rig:
+             prior="auto", progress=None) -> Rig:
     """Skin a GIVEN skeleton (positions in the mesh file's coordinates) without embedding one.
 
-    mesh: a path or a `Mesh`; skeleton: e.g. from `load_skeleton` (a RigNet rig, a diffrig rig.json).
+    mesh: a path or a `Mesh`; skeleton: e.g. from `load_skeleton` (a RigNet rig, a diffrig rig.json);
+    prior: for method 'fitted', as `skin.skin`'s.
     """
     timings: dict = {}
     with _timed(timings, "load", progress):
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
     diag = {"mesh": m.report.as_dict() if m.report else {}}
     positions = m.from_input(skeleton.positions)
-    weights = _skin(m, skeleton, positions, method, timings, diag, progress)
+    weights = _skin(m, skeleton, positions, method, timings, diag, progress, prior=prior)
     timings["total"] = sum(timings.values())
     return Rig(skeleton=skeleton, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)

@@ -1,7 +1,8 @@
 """Skin stage: skin weights for any joint tree inside a mesh.
 
 Methods: `nearest` (the seed app's rigid nearest-joint binding, kept as a reference), `heat` (bone
-heat, Baran & Popović 2007) and `fitted` (bone heat refined by a JAX objective over sampled poses;
+heat, Baran & Popović 2007) and `fitted` (bone heat, with an artist's conventions learned from an
+example rig where one fits the skeleton (`prior.py`), refined by a JAX objective over sampled poses;
 see `fit.py`). All return `Weights` on the welded mesh's vertices; `Weights.for_input` maps them to
 the input file's vertex order and `Weights.top` gives glTF's ≤ 4 influences.
 """
@@ -70,13 +71,15 @@ def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION, g
 
 
 def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float = 3.0,
-         fit_options: dict | None = None, grid=None) -> Weights:
+         fit_options: dict | None = None, grid=None, prior="auto") -> Weights:
     """Skin weights for `skeleton` inside `mesh` (a `diffrig.Mesh`).
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
     (normalised frame) is given. method: 'nearest', 'heat' or 'fitted'. grid: a depth grid of the
     mesh already at hand (normalised frame; `rig` passes its discretization's) for the visibility
-    test, saving the coarse one otherwise made for it.
+    test, saving the coarse one otherwise made for it. prior ('fitted' only): a `prior.SkinPrior`,
+    a prior's name or JSON path, 'auto' (a shipped prior naming every joint, if any) or None; the fit
+    starts from, and stays close to, bone heat with the prior's conventions applied (see prior.py).
     """
     if method not in METHODS:
         raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)})")
@@ -91,8 +94,12 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     if method == "heat":
         return Weights(w, skeleton.names, "heat", diag)
     from .fit import FitOptions, fit_weights
+    from .prior import resolve
 
-    wf, fdiag = fit_weights(v, f, skeleton.parents, p, w, bones, FitOptions(**(fit_options or {})))
+    chosen, why = resolve(prior, skeleton.names)
+    start = w if chosen is None else chosen.apply(w, skeleton.names)
+    wf, fdiag = fit_weights(v, f, skeleton.parents, p, start, bones, FitOptions(**(fit_options or {})))
+    fdiag["prior"] = {"name": chosen.name if chosen else None, "why": why}
     return Weights(wf, skeleton.names, "fitted", {**diag, "method": "fitted", "fit": fdiag})
 
 

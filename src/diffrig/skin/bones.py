@@ -44,13 +44,14 @@ def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np
 
 
 def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
-               tail_depth: float = 0.006) -> Bones:
+               tail_depth: float = 0.008) -> Bones:
     """Segments for skinning a joint tree posed at `positions` inside the mesh (same frame).
 
     leaf_depth: a leaf inside the mesh owns an extension segment when the ray from it along its
     parent bone's direction stays inside for more than this fraction of the parent bone's length;
     tail_depth: a leaf closer to the surface than this fraction of the mesh's largest extent is a
-    tail (MakeHuman's ends lie ≤ 0.5 % deep, CesiumMan's weighted leaves ≥ 1 %).
+    tail (MakeHuman's ends lie ≤ 0.61 % deep, mh_base's thumb tips the deepest; CesiumMan's weighted
+    leaves ≥ 1.08 %).
     """
     from ..mesh import surface_queries
 
