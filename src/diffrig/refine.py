@@ -220,10 +220,24 @@ class Refinement:
     success: bool
 
 
+def _f32(a):
+    """A float32 JAX array, cast by numpy and put on the device as is: `jnp.asarray` runs a small
+    jitted program per array, each compiled (or read from the persistent cache, ~20 ms) afresh in a
+    new CLI process."""
+    import jax
+
+    return jax.device_put(np.asarray(a, np.float32))
+
+
+def _i32(a):
+    import jax
+
+    return jax.device_put(np.asarray(a, np.int32))
+
+
 def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
           faces: np.ndarray):
     """Arrays for `energy`: (RefineParams with default weights, RefineData)."""
-    import jax.numpy as jnp
     import scipy.ndimage as ndi
 
     g = disc.grid
@@ -250,7 +264,6 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     anchor_mask = np.zeros(len(sk))
     anchor_mask[list(red.joints)] = 1.0
     anchor_mask *= free
-    f32 = jnp.float32
     near = surface_neighbourhoods(vertices, faces, initial)
     first_child = np.array([kids[j][0] if kids[j] else j for j in range(len(sk))])
     dir_weight, no_section = _bone_roles(sk, red, bones)
@@ -264,19 +277,19 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     anchor_mask = np.maximum(anchor_mask, SECTIONLESS_ANCHOR * free * (1.0 - centre_mask))
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     data = RefineData(
-        depth=jnp.asarray(depth, f32), medial_dist=jnp.asarray(medial_dist, f32),
-        origin=jnp.asarray(g.origin, f32), spacing=jnp.asarray(g.spacing, f32),
-        bones=jnp.asarray(bones), chain_of_bone=jnp.asarray(chain_of_bone),
-        sym_bones=jnp.asarray(np.array(sym, int).reshape(-1, 2)), free=jnp.asarray(free, f32),
-        free_index=jnp.asarray(np.flatnonzero(free)),
-        anchor_mask=jnp.asarray(anchor_mask, f32), anchor=jnp.asarray(initial, f32),
-        surface=jnp.asarray(near, f32),
-        centre_mask=jnp.asarray(centre_mask, f32), centre_radius=jnp.asarray(radius, f32),
-        sym_joints=jnp.asarray(np.array(sk.symmetric, int).reshape(-1, 2)),
-        central=jnp.asarray((sk.mirror_of() == np.arange(len(sk))).astype(np.float32)),
-        first_child=jnp.asarray(first_child), dir_weight=jnp.asarray(dir_weight, f32),
-        bones_parent_of=jnp.asarray(np.array(sk.parents)),
-        **{k: jnp.asarray(v, f32) for k, v in zip(("plane", "use_plane"), sagittal_plane(vertices, faces))})
+        depth=_f32(depth), medial_dist=_f32(medial_dist),
+        origin=_f32(g.origin), spacing=_f32(g.spacing),
+        bones=_i32(bones), chain_of_bone=_i32(chain_of_bone),
+        sym_bones=_i32(np.array(sym, int).reshape(-1, 2)), free=_f32(free),
+        free_index=_i32(np.flatnonzero(free)),
+        anchor_mask=_f32(anchor_mask), anchor=_f32(initial),
+        surface=_f32(near),
+        centre_mask=_f32(centre_mask), centre_radius=_f32(radius),
+        sym_joints=_i32(np.array(sk.symmetric, int).reshape(-1, 2)),
+        central=_f32(sk.mirror_of() == np.arange(len(sk))),
+        first_child=_i32(first_child), dir_weight=_f32(dir_weight),
+        bones_parent_of=_i32(np.array(sk.parents)),
+        **{k: _f32(v) for k, v in zip(("plane", "use_plane"), sagittal_plane(vertices, faces))})
     params = default_params(sk)
     return params, data
 
@@ -349,11 +362,8 @@ def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: i
 
 
 def default_params(sk: Skeleton, **weights) -> RefineParams:
-    import jax.numpy as jnp
-
     w = {**DEFAULT_WEIGHTS, **weights}
-    return RefineParams(template=jnp.asarray(sk.positions, jnp.float32),
-                        **{k: jnp.asarray(v, jnp.float32) for k, v in w.items()})
+    return RefineParams(template=_f32(sk.positions), **{k: _f32(v) for k, v in w.items()})
 
 
 def solve(params: RefineParams, data: RefineData, y0, max_steps: int = 100, rtol: float = 1e-4,
@@ -560,11 +570,9 @@ def _inside_step(p: np.ndarray, step: np.ndarray, depth_at) -> np.ndarray:
 def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
            faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100) -> Refinement:
     """Refine the discrete embedding's joint positions (normalised frame)."""
-    import jax.numpy as jnp
-
     p0, data = build(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
-    y0 = jnp.asarray(initial, jnp.float32)
+    y0 = _f32(initial)
     aot = os.environ.get(AOT_ENV)
     out = _aot_solve(Path(aot), params, data, y0, max_steps) if aot else None
     if out is None:
