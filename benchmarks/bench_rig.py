@@ -26,7 +26,10 @@ For each mesh:
   the ratios ours / Pinocchio.
 - landmark accuracy where there is a ground-truth rig (MakeHuman `*_cmu_mb_rig.txt`, CesiumMan):
   |ours - gt| / (mesh Y extent) * 100 per landmark of ../shared/data/landmarks.json, and the same for
-  Pinocchio's skeleton.out (mapped by anatomy: its "l" joints lie at -X, the character's right).
+  Pinocchio's skeleton.out (mapped by anatomy: its "l" joints lie at -X, the character's right);
+  and "torso": the distance of our spine, chest, neck and head joints to the ground truth's central
+  chain (the polyline through its hips, spine, neck and head joints), same units (Pinocchio's
+  skeleton has no such joints to compare).
 
 Writes OUT/rig.json and OUT/rig.md; --readme also replaces the text between the
 `<!-- bench:timings -->` / `<!-- /bench:timings -->` and `<!-- bench:accuracy -->` /
@@ -76,6 +79,12 @@ MESHES = [
     ("soma_base_body", "soma/soma_base_body.obj", None, None),
     ("armadillo", "scan/armadillo.obj", None, None),
 ]
+
+# The ground truth's central chain per convention (root to head), for the "torso" error
+CENTRAL_CHAIN = {"cmu_mb": ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head", "Head_end"),
+                 "cesium": ("Skeleton_torso_joint_1", "Skeleton_torso_joint_2", "torso_joint_3",
+                            "Skeleton_neck_joint_1", "Skeleton_neck_joint_2")}
+TORSO_JOINTS = ("spine", "chest", "neck", "head")
 
 # Pinocchio's 18-joint skeleton.out, index per anatomical landmark. Its "l" joints (4-7, 12-14) lie at
 # -X, which is the character's RIGHT (characters face +Z, left at +X); check_pinocchio_sides() verifies it.
@@ -319,6 +328,17 @@ def landmark_errors(joints: dict, gt: dict, y_extent: float) -> dict:
             for lm in gt if lm in joints}
 
 
+def torso_errors(joints: dict, sk, chain, y_extent: float) -> dict:
+    """Distance of each of our TORSO_JOINTS to the ground truth's central chain, % of the height."""
+    import numpy as np
+
+    from diffrig.skin.bones import point_segment_distance
+
+    P = sk.positions[[sk.index(n) for n in chain]]
+    return {n: float(point_segment_distance(np.asarray([joints[n]]), P[:-1], P[1:])[0].min() / y_extent * 100)
+            for n in TORSO_JOINTS}
+
+
 def accuracy(name: str, gt_rel: str, convention: str, warm: dict) -> dict | None:
     import diffrig
 
@@ -334,6 +354,9 @@ def accuracy(name: str, gt_rel: str, convention: str, warm: dict) -> dict | None
         out["ours_mean"] = statistics.fmean(ours.values())
         out["ours_max"] = max(ours.values())
         y_extent = warm["y_extent"]
+        if convention in CENTRAL_CHAIN and all(n in warm["joints"] for n in TORSO_JOINTS):
+            out["torso"] = torso_errors(warm["joints"], sk, CENTRAL_CHAIN[convention], y_extent)
+            out["torso_mean"] = statistics.fmean(out["torso"].values())
     else:
         y_extent = float(diffrig.load_mesh(MESHES_DIR / dict((m[0], m[1]) for m in MESHES)[name]).input_height)
     pts = read_pinocchio_skeleton(name)
@@ -451,11 +474,14 @@ def accuracy_tables(res: dict) -> str:
     acc = {n: m["accuracy"] for n, m in res["meshes"].items() if m.get("accuracy")}
     if not acc:
         return "(no mesh with a ground-truth rig was benchmarked)"
-    rows = ["| mesh | convention | landmarks | ours mean % | ours max % | Pinocchio mean % | Pinocchio max % |",
-            "|---|---|---:|---:|---:|---:|---:|"]
+    rows = ["| mesh | convention | landmarks | ours mean % | ours max % | Pinocchio mean % | Pinocchio max % "
+            "| torso: spine / chest / neck / head % |",
+            "|---|---|---:|---:|---:|---:|---:|---|"]
     for n, a in acc.items():
+        torso = " / ".join(_f(a["torso"][j]) for j in TORSO_JOINTS) if a.get("torso") else "–"
         rows.append(f"| {n} | {a['convention']} | {len(a['landmarks'])} | {_f(a.get('ours_mean'))} | "
-                    f"{_f(a.get('ours_max'))} | {_f(a.get('pinocchio_mean'))} | {_f(a.get('pinocchio_max'))} |")
+                    f"{_f(a.get('ours_max'))} | {_f(a.get('pinocchio_mean'))} | {_f(a.get('pinocchio_max'))} "
+                    f"| {torso} |")
     lms = json.loads((DATA / "landmarks.json").read_text())["landmarks"]
     rows += ["", "Per landmark, error in % of the mesh height, ours / Pinocchio:", "",
              "| landmark | " + " | ".join(acc) + " |", "|---|" + "---:|" * len(acc)]

@@ -234,3 +234,30 @@ def test_calibration_leaves_knees_alone_in_a_skirt():
     one = calibrated(merged)
     np.testing.assert_array_equal(one[knees[0]], x[knees[0]])
     np.testing.assert_allclose(one[knees[1]], apart[knees[1]], atol=1e-9)
+
+
+def test_calibration_puts_the_torso_on_the_midline(small_problem, refined):
+    """Chest and head go onto the midline through the centred hips, the neck to the centre of its
+    horizontal section, and the spine onto the hips-chest chord, wherever the refinement left them
+    (here pushed sideways and forward)."""
+    from diffrig.mesh import enclosing_section
+
+    p = small_problem
+    sk = p.skeleton
+    I = sk.index
+    x = refined.positions.copy()
+    depth = float(p.disc.grid.depth_at(x[I("spine")][None])[0])
+    x[I("spine")] += np.array([0.3, 0.0, 0.3]) * depth
+    x[I("chest")] += np.array([0.2, 0.0, 0.0]) * depth
+    out = refine.calibrate(x, sk, p.mesh.vertices, p.mesh.faces, p.disc.grid.depth_at)
+    mid = out[I("hips"), 0]
+    for name in ("spine", "chest", "head"):
+        assert abs(out[I(name), 0] - mid) < 1e-9, name
+    assert abs(x[I("spine"), 0] - mid) > 0.1 * depth  # it had to move
+    sec = enclosing_section(p.mesh.vertices, p.mesh.faces, x[I("neck")], np.array([0.0, 1.0, 0.0]))
+    assert sec is not None
+    np.testing.assert_allclose(out[I("neck")], sec.centroid, atol=1e-9)
+    a, b = out[I("hips")], out[I("chest")]
+    u = (b - a) / np.linalg.norm(b - a)
+    off = out[I("spine")] - a
+    assert np.linalg.norm(off - np.dot(off, u) * u) < 1e-9  # on the chord

@@ -492,7 +492,14 @@ SECTION_OFFSETS = {
     "ankle": (("knee", "ankle"), (0.027, -0.343, 0.043)),
 }
 HEIGHT_OFFSETS = {"shoulder": (0.0028, 0.0253, -0.0012)}
-LEVEL_CENTRED = ("hips",)  # central joints moved to the centroid of their horizontal section
+LEVEL_CENTRED = ("hips", "neck")  # central joints moved to the centroid of their horizontal section
+# The other central joints go onto the midline (the centred hips' x; the refinement only pulls them
+# there softly, and left the spine 1.2-1.5 % of the height to one side on every MakeHuman shape), the
+# spine also onto the chord from the hips to the chest: in a wide torso the medial surface is a sheet,
+# and the refined spine wandered along it (7 % of the height into mh_base's belly, 5.5 % on
+# CesiumMan). Measured on the ground-truth spine curves in benchmarks/bench_rig.py ("torso").
+MIDLINE = ("chest", "head", "spine")  # the spine last: its chord ends at the corrected chest
+ON_CHORD = {"spine": ("hips", "chest")}
 
 
 def _limb_frame(chord: np.ndarray, sx: float) -> np.ndarray:
@@ -506,7 +513,7 @@ def _limb_frame(chord: np.ndarray, sx: float) -> np.ndarray:
 
 def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: np.ndarray,
               depth_at, sections: dict = SECTION_OFFSETS, heights: dict = HEIGHT_OFFSETS,
-              level: tuple = LEVEL_CENTRED) -> np.ndarray:
+              level: tuple = LEVEL_CENTRED, midline: tuple = MIDLINE, chords: dict = ON_CHORD) -> np.ndarray:
     """Move the joints named `left_<key>` / `right_<key>` (default template names) to where rig makers
     put them (see SECTION_OFFSETS): limb joints to their cross-section's centroid plus the learned
     offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
@@ -514,7 +521,9 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
     meshes), whose section is also its mirror joint's (one loop around both legs: a skirt) or lies
     towards the body's midline (an arm against the torso), is left alone; a move that would bring
     a joint within a quarter of its depth of the surface is shortened (thin low-poly limbs). The
-    hips are moved to the centroid of their horizontal section. Templates without such names are
+    hips and the neck are moved to the centroid of their horizontal section; last, the other central
+    joints go onto the midline through the centred hips, the spine onto the chord from the hips to
+    the chest, unless that would take them out of the mesh. Templates without such names are
     unchanged."""
     from .mesh import enclosing_section
 
@@ -555,6 +564,24 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
             if side + key in names:
                 j = sk.index(side + key)
                 x[j] = _inside_step(x0[j], mirror * np.array(off) * height, depth_at)
+    if "hips" in names:
+        from .mesh import surface_queries
+
+        inside = lambda q: float(surface_queries(vertices, faces).winding_number(q[None])[0]) > 0.5
+        mid_x = x[sk.index("hips"), 0]
+        for key in midline:
+            if key not in names:
+                continue
+            j = sk.index(key)
+            target = x[j].copy()
+            if key in chords and set(chords[key]) <= names:
+                a, b = (x[sk.index(n)] for n in chords[key])
+                u = b - a
+                target = a + np.clip(np.dot(x[j] - a, u) / max(float(np.dot(u, u)), 1e-12), 0.0, 1.0) * u
+            target[0] = mid_x
+            moved = _inside_step(x[j], target - x[j], depth_at)
+            if inside(moved) or not inside(x[j]):  # never out of the mesh (a head at a thin neck's back)
+                x[j] = moved
     return x
 
 
