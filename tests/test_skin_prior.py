@@ -85,6 +85,9 @@ def test_fitted_starts_from_the_prior_asked_for(bent_bar, tmp_path):
     assert plain.diagnostics["fit"]["prior"]["name"] is None
     assert with_prior.diagnostics["fit"]["prior"]["name"] == "bar"
     assert _error(m, sk, with_prior.matrix, G) < 0.6 * _error(m, sk, plain.matrix, G)
+    # 'auto' fits where a prior applies and is bone heat elsewhere
+    assert skin(m, sk, "auto", prior=prior).method == "fitted"
+    assert skin(m, sk, "auto").method == "heat"  # no shipped prior names root/mid/tip
     np.testing.assert_allclose(with_prior.matrix.sum(1), 1.0, atol=1e-5)
     assert ((with_prior.matrix > 0).sum(1) <= 4).all()
 

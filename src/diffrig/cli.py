@@ -196,12 +196,10 @@ def cmd_rig(args) -> int:
 
 def _prior_argument(args, names):
     """(the --prior to pass on, a one-line problem or None), checked before any work is done; also
-    settles the default --method: fitted where a shipped prior names every joint, else heat."""
+    settles the default --method: 'auto' (fitted where a shipped prior names every joint, else heat,
+    decided by the skin stage), fitted with a prior file, heat with --prior none."""
     if args.method is None:
-        from .skin.prior import resolve
-
-        auto = args.prior == "auto" and resolve("auto", names)[0] is not None
-        args.method = "fitted" if auto or args.prior not in ("auto", "none") else "heat"
+        args.method = {"auto": "auto", "none": "heat"}.get(args.prior, "fitted")
     if args.prior in ("auto", "none"):
         return (None if args.prior == "none" else "auto"), None
     if args.method != "fitted":

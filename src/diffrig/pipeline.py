@@ -19,7 +19,8 @@ from .skeleton import LANDMARKS, Skeleton, humanoid
 
 RIG_FORMAT = "diffrig-rig/1"
 STAGES = ("load", "discretize", "embed", "refine", "skin")
-DEFAULT_SKIN = "heat"  # the best measured against ground-truth weights (benchmarks/bench_skin.py)
+DEFAULT_SKIN = "auto"  # the best measured against artists' weights (benchmarks/bench_skin.py): fitted
+# where a shipped skin prior names every joint, else heat (diffrig's own template: heat)
 
 
 class RigError(ValueError):
@@ -85,7 +86,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
     (default: `humanoid()`); fix_orientation: rotate a mesh that lies down or faces away into +Y up,
     facing +Z (otherwise such a mesh is refused); refine: run the JAX refinement after the A* search;
-    skin: 'heat', 'fitted', 'nearest' or None (no weights); skin_prior: for 'fitted', the artist's
+    skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods); skin_prior: for 'fitted', the artist's
     conventions to start from (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
     progress: optional callable receiving each stage's name as it starts.
     Raises MeshError / RigError with one-line messages for user mistakes.

@@ -230,6 +230,7 @@ def _f32(a):
 
 
 def _i32(a):
+    """An int32 JAX array, the same way."""
     import jax
 
     return jax.device_put(np.asarray(a, np.int32))

@@ -75,14 +75,21 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     """Skin weights for `skeleton` inside `mesh` (a `diffrig.Mesh`).
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
-    (normalised frame) is given. method: 'nearest', 'heat' or 'fitted'. grid: a depth grid of the
+    (normalised frame) is given. method: 'nearest', 'heat', 'fitted', or 'auto' (the best measured
+    against artists' weights: 'fitted' where `prior` resolves to a prior, else 'heat'). grid: a depth grid of the
     mesh already at hand (normalised frame; `rig` passes its discretization's) for the visibility
     test, saving the coarse one otherwise made for it. prior ('fitted' only): a `prior.SkinPrior`,
     a prior's name or JSON path, 'auto' (a shipped prior naming every joint, if any) or None; the fit
     starts from, and stays close to, bone heat with the prior's conventions applied (see prior.py).
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)})")
+    if method not in METHODS + ("auto",):
+        raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)} or auto)")
+    chosen, why = None, "no prior asked for"
+    if method in ("fitted", "auto"):
+        from .prior import resolve
+
+        chosen, why = resolve(prior, skeleton.names)
+        method = "fitted" if chosen is not None or method == "fitted" else "heat"
     p = mesh.from_input(skeleton.positions) if positions is None else np.asarray(positions, float)
     v, f = mesh.vertices, mesh.faces
     if method == "nearest":
@@ -94,9 +101,7 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     if method == "heat":
         return Weights(w, skeleton.names, "heat", diag)
     from .fit import FitOptions, fit_weights
-    from .prior import resolve
 
-    chosen, why = resolve(prior, skeleton.names)
     start = w if chosen is None else chosen.apply(w, skeleton.names)
     wf, fdiag = fit_weights(v, f, skeleton.parents, p, start, bones, FitOptions(**(fit_options or {})))
     fdiag["prior"] = {"name": chosen.name if chosen else None, "why": why}
