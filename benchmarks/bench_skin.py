@@ -71,15 +71,12 @@ PINOCCHIO_BONES_CMU = ["Spine1", "LowerBack", "Head", "RHipJoint", "RightUpLeg",
 
 def ground_truth(name: str):
     import diffrig
-    from diffrig.skeleton import read_rignet
+    from diffrig.skeleton import read_rignet, rignet_weights
 
     mesh_rel, rig_rel, _ = RIGS[name]
     m = diffrig.load_mesh(DATA / mesh_rel)
     sk, skin = read_rignet(DATA / rig_rel)
-    G = np.zeros((len(m.input_to_vertex), len(sk)))
-    for vi, lst in skin.items():
-        for j, w in lst:
-            G[vi, sk.index(j)] = w
+    G = rignet_weights(skin, sk, len(m.input_to_vertex))
     vin = m.to_input(m.vertices)[m.input_to_vertex]
     return m, sk, G, vin
 
@@ -142,9 +139,10 @@ def bench(name: str, poses: int) -> dict:
     first[m.input_to_vertex[::-1]] = np.arange(len(m.input_to_vertex))[::-1]
     faces_in = first[m.faces]
     res: dict = {"vertices": int(len(m.input_to_vertex)), "joints": len(sk), "poses": poses, "methods": {}}
+    chosen = resolve("auto", sk.names)[0]  # the shipped prior the default fit uses, if any
     for key, method, prior in (("nearest", "nearest", None), ("heat", "heat", None),
                                ("fitted_no_prior", "fitted", None), ("fitted", "fitted", "auto")):
-        if key == "fitted_no_prior" and resolve("auto", sk.names)[0] is None:
+        if key == "fitted_no_prior" and chosen is None:
             continue  # the same as "fitted"
         w, t = timed(lambda: S.skin(m, sk, method, prior=prior), runs=1 if method == "fitted" else 3)
         res["methods"][key] = {**score(w.for_input(m), G, vin, faces_in, T, height), "warm_s": t}
@@ -157,7 +155,6 @@ def bench(name: str, poses: int) -> dict:
             W4 = np.zeros_like(G)
             np.add.at(W4, (np.arange(len(W4))[:, None], idx), val)  # unused slots: (joint 0, weight 0)
             res["methods"]["heat_exported"] = score(W4, G, vin, faces_in, T, height)
-            chosen = resolve("auto", sk.names)[0]
             if chosen is not None:  # the prior alone, before the fit
                 res["prior"] = chosen.name
                 res["methods"]["heat_prior"] = score(chosen.apply(w.matrix, sk.names)[m.input_to_vertex], G, vin,

@@ -30,15 +30,11 @@ MH = REPO.parent / "shared" / "data" / "meshes" / "makehuman"
 def example(mesh_path, rig_path):
     """(mesh, skeleton, artist weights in the mesh file's vertex order)."""
     import diffrig
-    from diffrig.skeleton import read_rignet
+    from diffrig.skeleton import read_rignet, rignet_weights
 
     mesh = diffrig.load_mesh(mesh_path)
     sk, skin = read_rignet(rig_path)
-    W = np.zeros((len(mesh.input_to_vertex), len(sk)))
-    for vi, influences in skin.items():
-        for name, w in influences:
-            W[vi, sk.index(name)] = w
-    return mesh, sk, W
+    return mesh, sk, rignet_weights(skin, sk, len(mesh.input_to_vertex))
 
 
 def deformation(mesh, sk, W_welded, W_true_input) -> float:

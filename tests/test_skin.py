@@ -9,7 +9,7 @@ from conftest import shared_file
 
 import diffrig
 from diffrig.mesh import mesh_from_arrays
-from diffrig.skeleton import Skeleton, read_rignet
+from diffrig.skeleton import Skeleton, read_rignet, rignet_weights
 from diffrig.skin import metrics as MT
 from diffrig.skin import skin
 from diffrig.skin.laplacian import cotangent_laplacian, mass_matrix
@@ -201,10 +201,7 @@ def test_metrics_are_zero_for_equal_weights_and_rest_pose(bar):
 def _ground_truth(mesh_rel, rig_rel):
     m = diffrig.load_mesh(shared_file(mesh_rel))
     sk, sk_skin = read_rignet(shared_file(rig_rel))
-    G = np.zeros((len(m.input_to_vertex), len(sk)))
-    for vi, lst in sk_skin.items():
-        for name, wt in lst:
-            G[vi, sk.index(name)] = wt
+    G = rignet_weights(sk_skin, sk, len(m.input_to_vertex))
     vin = m.to_input(m.vertices)[m.input_to_vertex]
     return m, sk, G, vin, float(np.ptp(vin[:, 1]))
 

@@ -264,3 +264,12 @@ def read_rignet(path) -> tuple[Skeleton, dict]:
                 sym.append([n, n.replace(a, b, 1)])
                 break
     return Skeleton.from_dict({"joints": joints, "symmetric": sym}), skin
+
+
+def rignet_weights(skin: dict, skeleton: Skeleton, n_vertices: int) -> np.ndarray:
+    """The skin of `read_rignet` as a dense (n_vertices, joints) matrix, columns in skeleton order."""
+    W = np.zeros((n_vertices, len(skeleton)))
+    for vi, influences in skin.items():
+        for name, w in influences:
+            W[vi, skeleton.index(name)] = w
+    return W
