@@ -22,8 +22,8 @@ cut down to one number per joint so that a single example suffices and nothing i
 diffrig ships `mh_base`, learned on MakeHuman's base mesh with its CMU MotionBuilder rig
 (`examples/learn_skin_prior.py` rebuilds it); `skin(..., "fitted")` applies it to skeletons whose
 joints it all names (see `resolve`). It carries MakeHuman's conventions, not a law of anatomy: on
-CesiumMan's differently-minded artist the same kind of rule (sharper heat, rigid end bones) doubled the
-error (benchmarks/bench_skin.py, README).
+CesiumMan's differently-minded artist the same kind of rule (sharper heat, rigid end bones) more than
+doubled the error (the analysis is in the README's Skinning section).
 """
 
 from __future__ import annotations
@@ -55,12 +55,13 @@ class SkinPrior:
     biases: dict
     source: dict = field(default_factory=dict)
 
-    def covers(self, names) -> list[str]:
+    def missing(self, names) -> list[str]:
         """The joints of `names` this prior has no bias for (empty: it applies)."""
         known = {_key(n) for n in self.biases}
         return [n for n in names if _key(n) not in known]
 
     def bias_vector(self, names) -> np.ndarray:
+        """(J,) float32: each joint's bias (0 for a joint this prior does not name)."""
         by_key = {_key(n): float(b) for n, b in self.biases.items()}
         return np.array([by_key.get(_key(n), 0.0) for n in names], np.float32)
 
@@ -125,11 +126,11 @@ def resolve(prior, names) -> tuple[SkinPrior | None, str]:
     if prior == "auto":
         for name in shipped():
             cand = load_prior(name)
-            if not cand.covers(names):
+            if not cand.missing(names):
                 return cand, f"shipped prior '{name}' names every joint"
         return None, "no shipped prior names every joint of this skeleton"
     cand = prior if isinstance(prior, SkinPrior) else load_prior(prior)
-    missing = cand.covers(names)
+    missing = cand.missing(names)
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
         raise ValueError(f"skin prior '{cand.name}' has no bias for joint(s) {', '.join(missing[:3])}{more}")
