@@ -28,8 +28,8 @@ For each mesh:
   |ours - gt| / (mesh Y extent) * 100 per landmark of ../shared/data/landmarks.json, and the same for
   Pinocchio's skeleton.out (mapped by anatomy: its "l" joints lie at -X, the character's right);
   and "torso": the distance of our spine, chest, neck and head joints to the ground truth's central
-  chain (the polyline through its hips, spine, neck and head joints), same units (Pinocchio's
-  skeleton has no such joints to compare).
+  chain (the polyline through its hips, spine, neck and head joints), same units, beside the
+  same distance for Pinocchio's central joints (back, shoulders, head).
 
 Writes OUT/rig.json and OUT/rig.md; --readme also replaces the text between the
 `<!-- bench:timings -->` / `<!-- /bench:timings -->` and `<!-- bench:accuracy -->` /
@@ -85,6 +85,7 @@ CENTRAL_CHAIN = {"cmu_mb": ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Nec
                  "cesium": ("Skeleton_torso_joint_1", "Skeleton_torso_joint_2", "torso_joint_3",
                             "Skeleton_neck_joint_1", "Skeleton_neck_joint_2")}
 TORSO_JOINTS = ("spine", "chest", "neck", "head")
+PINOCCHIO_TORSO = {"back": 1, "shoulders": 0, "head": 3}  # its central joints besides the hips (2)
 
 # Pinocchio's 18-joint skeleton.out, index per anatomical landmark. Its "l" joints (4-7, 12-14) lie at
 # -X, which is the character's RIGHT (characters face +Z, left at +X); check_pinocchio_sides() verifies it.
@@ -328,15 +329,16 @@ def landmark_errors(joints: dict, gt: dict, y_extent: float) -> dict:
             for lm in gt if lm in joints}
 
 
-def torso_errors(joints: dict, sk, chain, y_extent: float) -> dict:
-    """Distance of each of our TORSO_JOINTS to the ground truth's central chain, % of the height."""
+def torso_errors(joints: dict, sk, chain, y_extent: float, names=TORSO_JOINTS) -> dict:
+    """Distance of each joint `names` (ours by default) to the ground truth's central chain, % of
+    the height."""
     import numpy as np
 
     from diffrig.skin.bones import point_segment_distance
 
     P = sk.positions[[sk.index(n) for n in chain]]
     return {n: float(point_segment_distance(np.asarray([joints[n]]), P[:-1], P[1:])[0].min() / y_extent * 100)
-            for n in TORSO_JOINTS}
+            for n in names}
 
 
 def accuracy(name: str, gt_rel: str, convention: str, warm: dict) -> dict | None:
@@ -367,6 +369,10 @@ def accuracy(name: str, gt_rel: str, convention: str, warm: dict) -> dict | None
         out["pinocchio"] = {lm: perr[lm] for lm in order}
         out["pinocchio_mean"] = statistics.fmean(perr.values())
         out["pinocchio_max"] = max(perr.values())
+        if convention in CENTRAL_CHAIN:
+            out["pinocchio_torso"] = torso_errors({n: pts[i] for n, i in PINOCCHIO_TORSO.items()}, sk,
+                                                  CENTRAL_CHAIN[convention], y_extent, tuple(PINOCCHIO_TORSO))
+            out["pinocchio_torso_mean"] = statistics.fmean(out["pinocchio_torso"].values())
     return out
 
 
@@ -475,13 +481,18 @@ def accuracy_tables(res: dict) -> str:
     if not acc:
         return "(no mesh with a ground-truth rig was benchmarked)"
     rows = ["| mesh | convention | landmarks | ours mean % | ours max % | Pinocchio mean % | Pinocchio max % "
-            "| torso: spine / chest / neck / head % |",
-            "|---|---|---:|---:|---:|---:|---:|---|"]
+            "| torso: spine / chest / neck / head % (mean) | Pinocchio torso: back / shoulders / head % (mean) |",
+            "|---|---|---:|---:|---:|---:|---:|---|---|"]
     for n, a in acc.items():
-        torso = " / ".join(_f(a["torso"][j]) for j in TORSO_JOINTS) if a.get("torso") else "–"
+        torso, ptorso = "–", "–"
+        if a.get("torso"):
+            torso = " / ".join(_f(a["torso"][j]) for j in TORSO_JOINTS) + f" ({_f(a['torso_mean'])})"
+        if a.get("pinocchio_torso"):
+            ptorso = (" / ".join(_f(a["pinocchio_torso"][j]) for j in PINOCCHIO_TORSO)
+                      + f" ({_f(a['pinocchio_torso_mean'])})")
         rows.append(f"| {n} | {a['convention']} | {len(a['landmarks'])} | {_f(a.get('ours_mean'))} | "
                     f"{_f(a.get('ours_max'))} | {_f(a.get('pinocchio_mean'))} | {_f(a.get('pinocchio_max'))} "
-                    f"| {torso} |")
+                    f"| {torso} | {ptorso} |")
     lms = json.loads((DATA / "landmarks.json").read_text())["landmarks"]
     rows += ["", "Per landmark, error in % of the mesh height, ours / Pinocchio:", "",
              "| landmark | " + " | ".join(acc) + " |", "|---|" + "---:|" * len(acc)]
