@@ -157,8 +157,8 @@ def bench(name: str, poses: int) -> dict:
             res["methods"]["heat_exported"] = score(W4, G, vin, faces_in, T, height)
             if chosen is not None:  # the prior alone, before the fit
                 res["prior"] = chosen.name
-                res["methods"]["heat_prior"] = score(chosen.apply(w.matrix, sk.names)[m.input_to_vertex], G, vin,
-                                                     faces_in, T, height)
+                prior_w = S.Weights(chosen.apply(w.matrix, sk.names), sk.names, "heat+prior")
+                res["methods"]["heat_prior"] = score(prior_w.for_input(m), G, vin, faces_in, T, height)
     res["ground_truth_stretch"] = stretch(vin, faces_in, G, T)
     rel = RIGS[name][2]
     if rel and (PINOCCHIO / rel).exists():

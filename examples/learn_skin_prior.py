@@ -38,12 +38,12 @@ def example(mesh_path, rig_path):
 
 
 def deformation(mesh, sk, W_welded, W_true_input) -> float:
-    from diffrig.skin import metrics
+    from diffrig.skin import Weights, metrics
 
-    idx = mesh.input_to_vertex
-    v = mesh.vertices[idx]
+    v = mesh.vertices[mesh.input_to_vertex]
     T = metrics.random_poses(sk.parents, mesh.from_input(sk.positions), 20, 40.0, seed=0)
-    return metrics.deformation_error(v, W_welded[idx], W_true_input, T, float(np.ptp(v[:, 1])))["mean_pct"]
+    W = Weights(W_welded, sk.names, "check").for_input(mesh)
+    return metrics.deformation_error(v, W, W_true_input, T, float(np.ptp(v[:, 1])))["mean_pct"]
 
 
 def main(argv=None) -> int:

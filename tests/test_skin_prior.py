@@ -15,7 +15,7 @@ from test_skin import _ground_truth, bar_skeleton, tube
 from diffrig.mesh import mesh_from_arrays
 from diffrig.skeleton import humanoid, read_rignet
 from diffrig.skin import metrics as MT
-from diffrig.skin import skin
+from diffrig.skin import Weights, skin
 from diffrig.skin.prior import SkinPrior, learn_prior, load_prior, resolve, shipped
 
 MH = "meshes/makehuman"
@@ -55,7 +55,7 @@ def bent_bar():
 def _error(m, sk, W_welded, G, seed=0):
     v = m.to_input(m.vertices)[m.input_to_vertex]
     T = MT.random_poses(sk.parents, sk.positions, 10, 40.0, seed=seed)
-    return MT.deformation_error(v, W_welded[m.input_to_vertex], G, T, 1.0)["mean_pct"]
+    return MT.deformation_error(v, Weights(W_welded, sk.names, "test").for_input(m), G, T, 1.0)["mean_pct"]
 
 
 def test_learning_recovers_a_convention_heat_misses(bent_bar, tmp_path):
@@ -149,5 +149,5 @@ def test_shipped_prior_on_held_out_makehuman_shapes():
     assert e_fit <= 0.7 * e_heat, (e_fit, e_heat)
     shipped_w = load_prior("mh_base").apply(heat.matrix, sk.names)
     relearned_w = relearned.apply(heat.matrix, sk.names)
-    e_ship, e_re = err(shipped_w[m.input_to_vertex]), err(relearned_w[m.input_to_vertex])
+    e_ship, e_re = (err(Weights(w, sk.names, "prior").for_input(m)) for w in (shipped_w, relearned_w))
     assert abs(e_re - e_ship) <= 0.1 * e_ship, (e_re, e_ship)

@@ -86,8 +86,9 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
     (default: `humanoid()`); fix_orientation: rotate a mesh that lies down or faces away into +Y up,
     facing +Z (otherwise such a mesh is refused); refine: run the JAX refinement after the A* search;
-    skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods); skin_prior: for 'fitted', the artist's
-    conventions to start from (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
+    skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods);
+    skin_prior: for 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
+    None, a name, a path or a SkinPrior);
     progress: optional callable receiving each stage's name as it starts.
     Raises MeshError / RigError with one-line messages for user mistakes.
     """

@@ -76,11 +76,12 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
     (normalised frame) is given. method: 'nearest', 'heat', 'fitted', or 'auto' (the best measured
-    against artists' weights: 'fitted' where `prior` resolves to a prior, else 'heat'). grid: a depth grid of the
-    mesh already at hand (normalised frame; `rig` passes its discretization's) for the visibility
-    test, saving the coarse one otherwise made for it. prior ('fitted' only): a `prior.SkinPrior`,
-    a prior's name or JSON path, 'auto' (a shipped prior naming every joint, if any) or None; the fit
-    starts from, and stays close to, bone heat with the prior's conventions applied (see prior.py).
+    against artists' weights: 'fitted' where `prior` resolves to a prior, else 'heat'). grid: a
+    depth grid of the mesh already at hand (normalised frame; `rig` passes its discretization's)
+    for the visibility test, saving the coarse one otherwise made for it. prior ('fitted', 'auto'):
+    a `prior.SkinPrior`, a prior's name or JSON path, 'auto' (a shipped prior naming every joint,
+    if any) or None; the fit starts from, and stays close to, bone heat with the prior's
+    conventions applied (see prior.py).
     """
     if method not in METHODS + ("auto",):
         raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)} or auto)")
