@@ -168,6 +168,18 @@ def cmd_rig(args) -> int:
     if problem:
         return _fail(problem)
     _enable_compilation_cache()
+    # a child process imports JAX and loads the compiled refinement while this one reads the mesh
+    # and embeds (see prewarm); while the child solves, this one imports what skinning and export need
+    solver = None
+    if not args.no_refine:
+        from .prewarm import solver_process
+
+        solver = solver_process(meanwhile=("diffrig.skin", "diffrig.export"))
+    with solver or contextlib.nullcontext():
+        return _rig_with(args, solver)
+
+
+def _rig_with(args, solver) -> int:
     from .mesh import MeshError
     from .pipeline import RigError, load_skeleton, rig, write_outputs
 
@@ -184,12 +196,16 @@ def cmd_rig(args) -> int:
     prior, problem = _prior_argument(args, template.names)
     if problem:
         return _fail(problem)
+    if solver is not None:
+        solver.prepare(template)
     try:
         with _progress() as update:
-            result = rig(args.mesh, template, fix_orientation=args.fix_orientation,
-                         refine=not args.no_refine, skin=args.method, skin_prior=prior, progress=update)
+            result = rig(args.mesh, template, fix_orientation=args.fix_orientation, refine=not args.no_refine,
+                         skin=args.method, skin_prior=prior, progress=update, solver=solver)
     except (MeshError, RigError) as exc:
         return _fail(str(exc))
+    if solver is not None:
+        solver.close()  # before writing: the child's memory is not needed any more
     _report(result, write_outputs(result, args.out), args.json)
     return 0
 

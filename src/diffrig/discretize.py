@@ -7,7 +7,7 @@ ray-parity inside test; that is 60-75 % of its run time and fails on open or mul
   segmentation using generalized winding numbers"; fast approximation of Barill et al. 2018), evaluated
   on a regular grid with libigl: robust to holes, seams and several components;
 - exact unsigned distance (closest point on the triangles, libigl AABB tree) only at inside grid
-  points and a narrow band around them; far outside a Euclidean distance transform suffices;
+  points and a narrow band around them; farther outside the taxicab distance to the inside suffices;
 - medial samples: inside grid points whose closest-point directions disagree with a neighbour's by
   more than 90° (Pinocchio's code criterion, dot ≤ 0), i.e. a discrete shrinking-ball test;
 - spheres packed greedily largest first, a graph between overlapping / Gabriel-adjacent spheres
@@ -76,8 +76,8 @@ class Discretization:
 def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, margin: int = 3):
     """Depth field on a regular grid spanning the mesh box; also closest-point directions inside.
 
-    Returns (grid, inside mask, unit directions from the closest surface point, (n,3) per grid point
-    (zero where not computed)).
+    Returns (grid, inside mask, unit directions from the closest surface point, (nx, ny, nz, 3)
+    float32 per grid point (zero where not computed)).
     """
     import scipy.ndimage as ndi
 
@@ -85,25 +85,31 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
 
     lo, hi = vertices.min(0), vertices.max(0)
     h = float((hi - lo).max()) / resolution
-    shape = np.ceil((hi - lo) / h).astype(int) + 1 + 2 * margin
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / h).astype(int) + 1 + 2 * margin)
     origin = lo - margin * h
-    axes = [origin[k] + h * np.arange(shape[k]) for k in range(3)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    inside = inside_mask(v, f, pts, origin, h, tuple(shape))
-    band = ndi.binary_dilation(inside, iterations=2)
-    exact = band.ravel()
-    d2, _, closest = surface_queries(v, f).squared_distance(pts[exact])
+    inside = inside_mask(v, f, origin, h, shape)
+    exact = np.flatnonzero(ndi.binary_dilation(inside, iterations=2))
+    pts = grid_points(exact, origin, h, shape)
+    d2, _, closest = surface_queries(v, f).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
-    far = ndi.distance_transform_edt(~inside) * h  # coarse outside distance
-    depth = -far.ravel().astype(np.float32)
+    # beyond the band only the sign is read, and the way back in (the refinement's penalty on bone
+    # samples outside): the taxicab distance to the inside, in grid steps (≥ 3 there: the band is
+    # the 2-step taxicab dilation), 8× cheaper than the Euclidean transform
+    far = ndi.distance_transform_cdt(~inside, metric="taxicab").astype(np.float32) * np.float32(h)
+    depth = -far.ravel()
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
-    dirs = np.zeros_like(pts)
-    dv = pts[exact] - closest
+    dirs = np.zeros((depth.size, 3), np.float32)
+    dv = pts - closest
     dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
     return Grid(origin, h, depth.reshape(shape)), inside, dirs.reshape(*shape, 3)
+
+
+def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
+    """Positions (n, 3) of the grid points with these flat (C-order) indices."""
+    return origin + h * np.stack(np.unravel_index(flat, shape), axis=-1)
 
 
 def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.ndarray:
@@ -124,7 +130,7 @@ def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.
     return occ
 
 
-def inside_mask(v, f, pts, origin, h, shape) -> np.ndarray:
+def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     """Grid points with generalised winding number > 1/2.
 
     The winding number is only evaluated near the surface (surface cells dilated by one); every
@@ -134,19 +140,18 @@ def inside_mask(v, f, pts, origin, h, shape) -> np.ndarray:
 
     from .mesh import surface_queries
 
-    winding = surface_queries(v, f).winding_number
+    winding = lambda flat: surface_queries(v, f).winding_number(grid_points(flat, origin, h, shape)) > 0.5
     near = ndi.binary_dilation(surface_voxels(v, f, origin, h, shape), iterations=1)
     inside = np.zeros(shape, bool)
-    flat_near = near.ravel()
-    inside.ravel()[flat_near] = winding(pts[flat_near]) > 0.5
+    flat_near = np.flatnonzero(near)
+    inside.ravel()[flat_near] = winding(flat_near)
     regions, n = ndi.label(~near)
     if n:
         reps = []
         for label, sl in enumerate(ndi.find_objects(regions), start=1):
             local = np.unravel_index(np.argmax(regions[sl] == label), regions[sl].shape)
             reps.append(np.ravel_multi_index(tuple(s.start + i for s, i in zip(sl, local)), shape))
-        reps = np.array(reps)
-        region_in = winding(pts[reps]) > 0.5
+        region_in = winding(np.array(reps))
         inside |= np.concatenate([[False], region_in])[regions]
     return inside
 
@@ -156,18 +161,21 @@ def medial_samples(grid: Grid, inside: np.ndarray, dirs: np.ndarray, min_depth: 
     h = grid.spacing
     min_depth = 1.0 * h if min_depth is None else min_depth
     d = grid.depth
-    medial = np.zeros(inside.shape, bool)
-    core = inside & (d > min_depth)
+    flat_dirs = dirs.reshape(-1, 3)
+    medial = np.zeros(inside.size, bool)
     for axis in range(3):
         lo = [slice(None)] * 3
         hi = [slice(None)] * 3
         lo[axis], hi[axis] = slice(0, -1), slice(1, None)
-        lo, hi = tuple(lo), tuple(hi)
         # neighbours (i, i+1) along the axis, both inside, whose directions disagree
-        split = inside[lo] & inside[hi] & ((dirs[lo] * dirs[hi]).sum(-1) <= 0.0)
-        medial[lo] |= split
-        medial[hi] |= split
-    medial &= core
+        both = np.zeros(inside.shape, bool)
+        both[tuple(lo)] = inside[tuple(lo)] & inside[tuple(hi)]
+        i = np.flatnonzero(both)
+        j = i + inside.strides[axis]  # the next point along the axis (a bool array's strides are 1-byte)
+        split = (flat_dirs[i] * flat_dirs[j]).sum(-1) <= 0.0
+        medial[i[split]] = True
+        medial[j[split]] = True
+    medial = medial.reshape(inside.shape) & inside & (d > min_depth)
     idx = np.argwhere(medial)
     pts = grid.origin + h * idx
     return pts, d[medial].astype(np.float64)

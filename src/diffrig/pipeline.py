@@ -80,7 +80,7 @@ def _timed(timings: dict, stage: str, progress=None):
 
 def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False,
         refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
-        skin_prior="auto", progress=None) -> Rig:
+        skin_prior="auto", progress=None, solver=None) -> Rig:
     """Embed a skeleton in a humanoid mesh and skin it.
 
     mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
@@ -89,7 +89,9 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods);
     skin_prior: for 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
     None, a name, a path or a SkinPrior);
-    progress: optional callable receiving each stage's name as it starts.
+    progress: optional callable receiving each stage's name as it starts;
+    solver: where the refinement's solve runs (`refine.refine`'s `solver`; the CLI passes a
+    `prewarm.SolverProcess`); default: in this process.
     Raises MeshError / RigError with one-line messages for user mistakes.
     """
     from . import discretize as disc_mod
@@ -129,7 +131,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         from . import refine as refine_mod
 
         with _timed(timings, "refine", progress):
-            r = refine_mod.refine(d, template, positions, m.vertices, m.faces)
+            r = refine_mod.refine(d, template, positions, m.vertices, m.faces, solver=solver)
             positions = refine_mod.calibrate(r.positions, template, m.vertices, m.faces,
                                              d.grid.depth_at)
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,

@@ -220,44 +220,49 @@ class Refinement:
     success: bool
 
 
-def _f32(a):
-    """A float32 JAX array, cast by numpy and put on the device as is: `jnp.asarray` runs a small
-    jitted program per array, each compiled (or read from the persistent cache, ~20 ms) afresh in a
-    new CLI process."""
+def _f32(a) -> np.ndarray:
+    return np.asarray(a, np.float32)
+
+
+def _i32(a) -> np.ndarray:
+    return np.asarray(a, np.int32)
+
+
+def to_device(tree):
+    """The arrays of `tree` (numpy, as `build_arrays` makes them) as JAX arrays, in one `device_put`:
+    `jnp.asarray` would run a small jitted program per array, each compiled (or read from the
+    persistent cache, ~20 ms) afresh in a new CLI process."""
     import jax
 
-    return jax.device_put(np.asarray(a, np.float32))
-
-
-def _i32(a):
-    """An int32 JAX array, the same way."""
-    import jax
-
-    return jax.device_put(np.asarray(a, np.int32))
+    return jax.device_put(tree)
 
 
 def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
           faces: np.ndarray):
-    """Arrays for `energy`: (RefineParams with default weights, RefineData)."""
-    import scipy.ndimage as ndi
+    """Arrays for `energy`: (RefineParams with default weights, RefineData), on the JAX device."""
+    params, data = build_arrays(disc, sk, initial, vertices, faces)
+    return to_device((params, padded(data)))
 
-    g = disc.grid
-    medial_mask = np.zeros(g.depth.shape, bool)
-    idx = np.round((disc.medial - g.origin) / g.spacing).astype(int)
-    medial_mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    medial_dist = ndi.distance_transform_edt(~medial_mask) * g.spacing
-    # pad to a fixed cube so that one compiled solver serves every mesh
-    side = max(FIELD_SIDE, *g.depth.shape)
-    pad = [(0, side - s) for s in g.depth.shape]
-    depth = np.pad(g.depth, pad, constant_values=-1.0)
-    medial_dist = np.pad(medial_dist, pad, constant_values=1.0)
+
+def padded(data: RefineData) -> RefineData:
+    """`data` with its fields padded to a cube of side FIELD_SIDE (or more), outside the mesh, so
+    that one compiled solver serves every mesh."""
+    side = max(FIELD_SIDE, *data.depth.shape)
+    if data.depth.shape == (side,) * 3:
+        return data
+    pad = [(0, side - s) for s in data.depth.shape]
+    return data._replace(depth=np.pad(data.depth, pad, constant_values=-1.0),
+                         medial_dist=np.pad(data.medial_dist, pad, constant_values=1.0))
+
+
+def _skeleton_arrays(sk: Skeleton) -> dict:
+    """The RefineData fields that depend on the skeleton alone (its index structure and roles)."""
     red = reduce(sk)
     bones = sk.bones
     chain_of = np.zeros(len(sk), int)
     for c, chain in enumerate(red.chains):
         for j in chain[1:]:
             chain_of[j] = c
-    chain_of_bone = chain_of[bones[:, 1]]
     bone_index = {int(ch): i for i, (_, ch) in enumerate(bones)}
     sym = [(bone_index[a], bone_index[b]) for a, b in sk.symmetric if a in bone_index and b in bone_index]
     kids = sk.children
@@ -265,7 +270,6 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     anchor_mask = np.zeros(len(sk))
     anchor_mask[list(red.joints)] = 1.0
     anchor_mask *= free
-    near = surface_neighbourhoods(vertices, faces, initial)
     first_child = np.array([kids[j][0] if kids[j] else j for j in range(len(sk))])
     dir_weight, no_section = _bone_roles(sk, red, bones)
     # chain-interior joints (one parent, one child) are centred in their cross-section, except the
@@ -276,23 +280,47 @@ def build(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
     # the joints without a section term are held (weakly) by their discrete position too, so that
     # the energy has no flat directions (a well-posed solve and implicit gradient)
     anchor_mask = np.maximum(anchor_mask, SECTIONLESS_ANCHOR * free * (1.0 - centre_mask))
-    radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
-    data = RefineData(
-        depth=_f32(depth), medial_dist=_f32(medial_dist),
-        origin=_f32(g.origin), spacing=_f32(g.spacing),
-        bones=_i32(bones), chain_of_bone=_i32(chain_of_bone),
+    return dict(
+        bones=_i32(bones), chain_of_bone=_i32(chain_of[bones[:, 1]]),
         sym_bones=_i32(np.array(sym, int).reshape(-1, 2)), free=_f32(free),
-        free_index=_i32(np.flatnonzero(free)),
-        anchor_mask=_f32(anchor_mask), anchor=_f32(initial),
-        surface=_f32(near),
-        centre_mask=_f32(centre_mask), centre_radius=_f32(radius),
-        sym_joints=_i32(np.array(sk.symmetric, int).reshape(-1, 2)),
-        central=_f32(sk.mirror_of() == np.arange(len(sk))),
-        first_child=_i32(first_child), dir_weight=_f32(dir_weight),
-        bones_parent_of=_i32(np.array(sk.parents)),
-        **{k: _f32(v) for k, v in zip(("plane", "use_plane"), sagittal_plane(vertices, faces))})
-    params = default_params(sk)
-    return params, data
+        free_index=_i32(np.flatnonzero(free)), anchor_mask=_f32(anchor_mask),
+        centre_mask=_f32(centre_mask), sym_joints=_i32(np.array(sk.symmetric, int).reshape(-1, 2)),
+        central=_f32(sk.mirror_of() == np.arange(len(sk))), first_child=_i32(first_child),
+        dir_weight=_f32(dir_weight), bones_parent_of=_i32(np.array(sk.parents)))
+
+
+def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
+                 faces: np.ndarray):
+    """`build`'s (RefineParams, RefineData) as numpy arrays (float32 / int32), without importing JAX,
+    and with the fields on the grid's own shape (`padded` makes them a cube)."""
+    import scipy.ndimage as ndi
+
+    g = disc.grid
+    medial_mask = np.zeros(g.depth.shape, bool)
+    idx = np.round((disc.medial - g.origin) / g.spacing).astype(int)
+    medial_mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    medial_dist = ndi.distance_transform_edt(~medial_mask) * g.spacing
+    near = surface_neighbourhoods(vertices, faces, initial)
+    radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
+    plane, use_plane = sagittal_plane(vertices, faces)
+    data = RefineData(
+        depth=_f32(g.depth), medial_dist=_f32(medial_dist), origin=_f32(g.origin), spacing=_f32(g.spacing),
+        anchor=_f32(initial), surface=_f32(near), centre_radius=_f32(radius),
+        plane=_f32(plane), use_plane=_f32(use_plane), **_skeleton_arrays(sk))
+    return default_params(sk), data
+
+
+def arg_spec(sk: Skeleton, field_side: int = FIELD_SIDE) -> list:
+    """[(shape, dtype string)] of the leaves of `build_arrays`'s (params, data) and of y0 for this
+    skeleton at the default grid resolution, known before any mesh is read (a solver compiled for
+    them in advance serves the rig; see `prepare_solve`)."""
+    n = len(sk)
+    shaped = lambda *shape: np.broadcast_to(np.float32(0), shape)
+    data = RefineData(
+        depth=shaped(field_side, field_side, field_side), medial_dist=shaped(field_side, field_side, field_side),
+        origin=shaped(3), spacing=shaped(), anchor=shaped(n, 3), surface=shaped(n, NEIGHBOURS, 3),
+        centre_radius=shaped(n), plane=shaped(), use_plane=shaped(), **_skeleton_arrays(sk))
+    return [(a.shape, a.dtype.str) for a in (*default_params(sk), *data, shaped(n, 3))]
 
 
 SYMMETRY_TOLERANCE = 0.004  # mean mirror distance (normalised units) below which a mesh is symmetric
@@ -363,6 +391,7 @@ def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: i
 
 
 def default_params(sk: Skeleton, **weights) -> RefineParams:
+    """The energy's parameters: the template's rest positions and the term weights (numpy float32)."""
     w = {**DEFAULT_WEIGHTS, **weights}
     return RefineParams(template=_f32(sk.positions), **{k: _f32(v) for k, v in w.items()})
 
@@ -452,29 +481,59 @@ def _export(args, max_steps: int) -> bytes:
     return jax.export.export(fn, disabled_checks=checks)(*args).serialize()
 
 
+def _aot_call(cache: Path, args, max_steps: int):
+    """The solve for `args`' shapes (arrays or jax.ShapeDtypeStructs) from its exported copy in
+    `cache`, made there on first use; kept in memory per shape key."""
+    import jax
+
+    key = _aot_key(args, max_steps)
+    call = _AOT.get(key)
+    if call is None:
+        path = cache / f"refine-{key}.jaxexport"
+        if path.exists():
+            blob = path.read_bytes()
+        else:
+            blob = _export(args, max_steps)
+            cache.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
+        call = _AOT[key] = jax.jit(jax.export.deserialize(bytearray(blob)).call)
+    return call
+
+
 def _aot_solve(cache: Path, params, data, y0, max_steps: int):
     """`_solve_with_energies` through an exported copy in `cache` (made there on first use), or None
     if that cannot be done (no flatbuffers, unwritable folder, an unexportable program...)."""
-    import jax
-
-    args = (list(params), list(data), y0)
     try:
-        key = _aot_key(args, max_steps)
-        call = _AOT.get(key)
-        if call is None:
-            path = cache / f"refine-{key}.jaxexport"
-            if path.exists():
-                blob = path.read_bytes()
-            else:
-                blob = _export(args, max_steps)
-                cache.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(blob)
-                os.replace(tmp, path)
-            call = _AOT[key] = jax.jit(jax.export.deserialize(bytearray(blob)).call)
-        return call(*args)
+        return _aot_call(cache, (list(params), list(data), y0), max_steps)(list(params), list(data), y0)
     except Exception:  # noqa: BLE001 - any failure falls back to the ordinary jitted solve
         return None
+
+
+def prepare_solve(spec: list, n_params: int, max_steps: int = 100) -> bool:
+    """Load and compile, before any mesh is read, the exported solve for the argument shapes `spec`
+    (`arg_spec`; the first n_params leaves are RefineParams'), from the folder named by AOT_ENV. A
+    later `refine` with those shapes runs it at once. False where that cannot be done."""
+    import jax
+
+    aot = os.environ.get(AOT_ENV)
+    if not aot:
+        return False
+    leaves = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in spec]
+    args = (leaves[:n_params], leaves[n_params:-1], leaves[-1])
+    try:
+        key = _aot_key(args, max_steps)
+        _AOT[key] = compiled = _aot_call(Path(aot), args, max_steps).lower(*args).compile()
+        # one run on zeros (all weights 0: converged at the first step) sets up the program's
+        # buffers and threads, ~0.05 s that the first real solve would otherwise spend
+        zeros = [np.zeros(leaf.shape, leaf.dtype) for leaf in leaves]
+        data = RefineData(*zeros[n_params:-1])
+        data = data._replace(spacing=np.float32(1.0), free_index=np.arange(len(data.free_index), dtype=np.int32))
+        compiled(zeros[:n_params], list(data), zeros[-1])
+    except Exception:  # noqa: BLE001 - the solve is then loaded when it is first called
+        return False
+    return True
 
 
 # Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
@@ -595,16 +654,31 @@ def _inside_step(p: np.ndarray, step: np.ndarray, depth_at) -> np.ndarray:
     return p
 
 
-def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
-           faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100) -> Refinement:
-    """Refine the discrete embedding's joint positions (normalised frame)."""
-    p0, data = build(disc, sk, initial, vertices, faces)
-    params = p0 if params is None else params
-    y0 = _f32(initial)
+def solve_arrays(params, data, y0, max_steps: int = 100) -> tuple:
+    """`refine`'s solve in this process, through the exported copy where AOT_ENV names a folder:
+    (x, steps, ok, energy before, energy after) as numpy arrays."""
+    params, data, y0 = to_device((params, padded(data), y0))
     aot = os.environ.get(AOT_ENV)
     out = _aot_solve(Path(aot), params, data, y0, max_steps) if aot else None
     if out is None:
         out = _jitted(_solve_with_energies)(params, data, y0, max_steps=max_steps)
+    return tuple(np.asarray(o) for o in out)
+
+
+def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
+           faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100,
+           solver=None) -> Refinement:
+    """Refine the discrete embedding's joint positions (normalised frame).
+
+    solver: optional callable with `solve_arrays`' arguments and outputs that solves elsewhere (the
+    CLI's `prewarm.SolverProcess`, which has JAX loaded by then), returning None where it failed;
+    it gets `build_arrays`' numpy arrays. Default (and fallback): `solve_arrays` in this process."""
+    p0, data = build_arrays(disc, sk, initial, vertices, faces)
+    params = p0 if params is None else params
+    y0 = _f32(initial)
+    out = solver(params, data, y0, max_steps) if solver is not None else None
+    if out is None:
+        out = solve_arrays(params, data, y0, max_steps)
     x, steps, ok, e0, e1 = out
     return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
                       energy_after=float(e1), steps=int(steps), success=bool(ok))

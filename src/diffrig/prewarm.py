@@ -1,0 +1,133 @@
+"""A solver process for the command line: JAX and the refinement's compiled solve, made ready on the
+machine's other core while the main process reads the mesh, discretizes and embeds.
+
+A fresh `diffrig rig` spends about 0.6-0.8 s importing JAX and loading the refinement's exported,
+compiled solve (`refine.prepare_solve`) before it can refine, and about as long before that reading
+the mesh and searching for the embedding, which needs no JAX. `SolverProcess` starts a child Python
+process (`python -m diffrig.prewarm`) that does the first while the parent does the second; the
+parent then sends `refine.build_arrays`' numpy arrays through a pipe and gets the solve's outputs
+back. The parent never imports JAX. Anything that goes wrong in the child (it cannot start, dies,
+answers garbage) makes `solve` return None, and `refine.refine` solves in-process as before.
+
+Messages are pickles over the child's stdin / stdout, between two processes of the same program.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import pickle
+import subprocess
+import sys
+
+ENV = "DIFFRIG_SOLVER_PROCESS"  # set to 0 to refine in the CLI's own process
+
+
+class SolverProcess:
+    """A child process that imports JAX at once and, once told the skeleton template (`prepare`),
+    loads the refinement's compiled solve for it; call it as `refine.refine`'s `solver`.
+    meanwhile: modules to import while the child solves (what the stages after the refinement
+    need). Use as a context manager: leaving it ends the child."""
+
+    def __init__(self, meanwhile=()):
+        self.meanwhile = tuple(meanwhile)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the folder holding diffrig/
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+        self._proc = None
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-m", "diffrig.prewarm"], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+        except OSError:
+            self._proc = None
+
+    def prepare(self, template, max_steps: int = 100) -> None:
+        """Have the child compile the solve for this template's shapes (`refine.arg_spec`)."""
+        from . import refine
+
+        if self._proc is None:
+            return
+        try:
+            spec = refine.arg_spec(template)
+        except Exception:  # noqa: BLE001 - a template the embedding will refuse with its own message
+            return
+        try:
+            self._send(("prepare", spec, len(refine.RefineParams._fields), max_steps))
+        except OSError:
+            self.close()
+
+    def _send(self, message) -> None:
+        pickle.dump(message, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        self._proc.stdin.flush()
+
+    def __call__(self, params, data, y0, max_steps: int):
+        """The solve's outputs (x, steps, ok, e0, e1) as numpy arrays, or None if the child failed."""
+        if self._proc is None:
+            return None
+        try:
+            self._send(("solve", tuple(params), tuple(data), y0, max_steps))
+            for name in self.meanwhile:
+                importlib.import_module(name)
+            status, out = pickle.load(self._proc.stdout)
+        except (OSError, EOFError, pickle.UnpicklingError, ValueError):
+            self.close()
+            return None
+        return out if status == "ok" else None
+
+    def close(self) -> None:
+        """End the child now (it may still be importing: it is killed, not waited for)."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        for stream in (proc.stdin, proc.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def solver_process(meanwhile=()) -> SolverProcess | None:
+    """A started `SolverProcess`, or None where ENV is 0."""
+    if os.environ.get(ENV, "1") == "0":
+        return None
+    return SolverProcess(meanwhile)
+
+
+def _serve(stdin, stdout) -> None:
+    """The child: import JAX, prepare the solve, then answer solve requests until the parent closes
+    the pipe."""
+    import jax  # noqa: F401 - the slow part, done before the template arrives
+
+    from . import refine
+
+    while True:
+        try:
+            message = pickle.load(stdin)
+        except EOFError:
+            return
+        if message[0] == "prepare":
+            refine.prepare_solve(*message[1:])
+            continue
+        _, params, data, y0, max_steps = message
+        try:
+            out = refine.solve_arrays(refine.RefineParams(*params), refine.RefineData(*data), y0, max_steps)
+            reply = ("ok", out)
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, which solves itself
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        pickle.dump(reply, stdout, protocol=pickle.HIGHEST_PROTOCOL)
+        stdout.flush()
+
+
+if __name__ == "__main__":
+    # replies go to the original stdout; anything else printed (by JAX, XLA) goes to stderr
+    replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    _serve(sys.stdin.buffer, replies)
