@@ -86,7 +86,12 @@ def small_problem(small_mesh_path) -> Problem:
 
 
 def input_vertices(path) -> np.ndarray:
-    """The vertices of a mesh file exactly as written in it (no welding or normalisation)."""
+    """The vertices of a mesh file exactly as written in it (no welding or normalisation): an OBJ's
+    `v` lines in order (unreferenced ones included), other formats as trimesh reads them."""
+    path = str(path)
+    if path.lower().endswith(".obj"):
+        with open(path) as fh:
+            return np.array([ln.split()[1:4] for ln in fh if ln.startswith("v ")], dtype=np.float64)
     import trimesh
 
-    return np.asarray(trimesh.load(str(path), process=False, force="mesh").vertices, dtype=np.float64)
+    return np.asarray(trimesh.load(path, process=False, force="mesh").vertices, dtype=np.float64)

@@ -75,6 +75,50 @@ def test_formats_give_the_same_welded_mesh(converted, label):
     assert m.scale == pytest.approx(reference.scale, rel=1e-6)
 
 
+ALL_OBJ = LOWPOLY + HALF_BODIES + ["meshes/cesium/CesiumMan.obj", "meshes/soma/soma_base_body.obj",
+                                   "meshes/scan/armadillo.obj"] + [
+    f"meshes/makehuman/{n}/{n}.obj" for n in ("mh_base", "mh_male_young", "mh_female_young", "mh_female_child")]
+
+
+@pytest.mark.parametrize("relative", ALL_OBJ)
+def test_obj_reader_gives_trimeshs_mesh(relative):
+    """diffrig's OBJ reader (the command line's, without trimesh's import) gives the triangles trimesh
+    gives, in the same order, on the file's own vertices (trimesh also drops unreferenced ones)."""
+    from diffrig.mesh import read_obj
+
+    path = shared_file(relative)
+    v, f = read_obj(str(path))
+    tm = trimesh.load(str(path), process=False, force="mesh")
+    used = np.unique(f)
+    np.testing.assert_array_equal(v, input_vertices(path))
+    np.testing.assert_array_equal(v[used], tm.vertices)
+    np.testing.assert_array_equal(np.searchsorted(used, f), tm.faces)
+
+
+def test_obj_reader_statements(tmp_path):
+    """Negative indices, v/vt/vn corners, a w coordinate, mixed polygons (fans) and ignored
+    statements; files it cannot read go to trimesh (None)."""
+    from diffrig.mesh import read_obj
+
+    text = ("# comment\nmtllib m.mtl\no body\nv 0 0 0 1\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
+            "g a\nusemtl x\ns off\nf 1/1/1 2/1/1 3/1/1\nf -4//1 -2//1 -1//1\nv 0 0 1\nv 2 0 0\n"
+            "f 1 2 3 4\nf 1 2 3 4 5 6\n")
+    path = tmp_path / "m.obj"
+    path.write_text(text)
+    v, f = read_obj(str(path))
+    assert v.shape == (6, 3) and v[0].tolist() == [0, 0, 0] and v[5].tolist() == [2, 0, 0]
+    # triangles in file order, then the quad's halves, then the hexagon's fan
+    assert f.tolist() == [[0, 1, 2], [0, 2, 3], [0, 1, 2], [2, 3, 0], [0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 5]]
+    tm = trimesh.load(str(path), process=False, force="mesh")
+    assert len(tm.faces) == len(f)
+    for bad in ("v 0 0 0\n  v 1 0 0\n", "v 0 0\nv 1 0 0\n", "v 0 0 0 \\\n 1\n", "v 0 0 0\ncurv 0 1 1 2\n", "v a b c\n",
+                "v 0 0 0\nf 1 2\n", "v 0 0 0\nf 0 1 2\n", "v 0 0 0\nf 1 2 3 # c\n"):
+        path.write_text(bad)
+        assert read_obj(str(path)) is None, bad
+    path.write_bytes(b"v 0 0 0\n# caf\xe9\n")
+    assert read_obj(str(path)) is None
+
+
 def test_ply_encodings_really_differ(converted):
     """Guard for the test above: the ascii and binary PLY copies are what their names say."""
     assert b"format ascii" in converted["ply-ascii"].read_bytes()[:200]

@@ -113,7 +113,81 @@ class Mesh:
 
 # ----------------------------------------------------------------------------------------- loading
 
+def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertex positions and triangles of an OBJ file's `v` and `f` statements, in the file's order,
+    or None where the file holds anything this reader leaves to trimesh (not UTF-8, indented or
+    continued lines, free-form geometry, unparsable numbers). Faces are triangulated as trimesh does
+    (the triangles, then each quad's 0-1-2 halves, then its 2-3-0 halves, then fans of larger
+    polygons), so the two give the same mesh; other statements (vt, vn, groups, materials) are
+    ignored. Reading an OBJ this way spares the command line trimesh's import, 0.1-0.15 s."""
+    import re
+
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    verts, faces, before = [], [], []
+    for line in text.splitlines():
+        head = line[:2]
+        if head == "v ":
+            verts.append(line[2:])
+        elif head == "f ":
+            faces.append(line[2:])
+            before.append(len(verts))
+        elif line[:1] in (" ", "\t") or line.endswith("\\") or head in ("cs", "cu", "su"):
+            return None
+    # one token list per face line: whitespace runs made single spaces, texture / normal indices cut
+    body = re.sub(r"/\S*", "", re.sub(r"[ \t]+", " ", "\n".join(ln.strip() for ln in faces)))
+    v, idx = _parse_numbers(" ".join(verts), np.float64), _parse_numbers(body, np.int64)
+    if idx is None:
+        return None
+    if v is None or v.size != 3 * len(verts):  # w or vertex colours after x y z, or garbage: line by line
+        try:
+            v = np.array([ln.split()[:3] for ln in verts], dtype=np.float64)
+        except ValueError:
+            return None
+        if v.shape != (len(verts), 3):
+            return None
+    v = v.reshape(-1, 3)
+    chars = np.frombuffer(body.encode(), np.uint8)
+    line_of = np.cumsum(chars == 10)
+    counts = np.bincount(line_of[chars == 32], minlength=len(faces)) + 1 if faces else np.zeros(0, np.int64)
+    if idx.size != counts.sum() or (counts < 3).any() or (idx == 0).any():
+        return None
+    # 1-based, or negative: relative to the vertices defined before the face
+    idx = np.where(idx > 0, idx - 1, np.repeat(np.array(before, np.int64), counts) + idx)
+    start = np.cumsum(counts) - counts
+    corner = lambda n, k: idx[start[counts == n][:, None] + np.asarray(k)]
+    fans = [np.stack([np.full(n - 2, idx[s]), idx[s + 1:s + n - 1], idx[s + 2:s + n]], axis=1)
+            for s, n in zip(start[counts > 4], counts[counts > 4])]
+    tri = np.vstack([corner(3, [0, 1, 2]), corner(4, [0, 1, 2]), corner(4, [2, 3, 0]), *fans])
+    return v, tri.reshape(-1, 3).astype(np.int64)
+
+
+def _parse_numbers(text: str, dtype) -> np.ndarray | None:
+    """The whitespace-separated numbers in text, or None where something else is in it."""
+    import warnings
+
+    with warnings.catch_warnings():  # older numpy warns, newer raises, where text does not parse
+        warnings.simplefilter("error")
+        try:
+            return np.fromstring(text, dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+
+
 def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
+    if path.lower().endswith(".obj"):
+        arrays = read_obj(path)
+        if arrays is not None:
+            v, f = arrays
+            if len(v) == 0:
+                raise MeshError(path, "mesh has no vertices")
+            if len(f) == 0:
+                raise MeshError(path, "mesh has no triangle faces (only points)")
+            return v, f
     import trimesh
 
     try:
