@@ -201,22 +201,50 @@ def joints_outside(r) -> list:
 
 # ------------------------------------------------------------------------------------ subprocesses
 
+def _tree_rss_mb(pid: int) -> float:
+    """Resident memory of a process and its descendants now (Linux /proc), MB; 0 once it is gone."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as fh:
+                total += next((float(ln.split()[1]) for ln in fh if ln.startswith("VmRSS:")), 0.0) / 1024.0
+            with open(f"/proc/{p}/task/{p}/children") as fh:
+                todo += [int(c) for c in fh.read().split()]
+        except (OSError, ValueError):
+            continue
+    return total
+
+
 def run_child(cmd, env=None, timeout: float = 900.0) -> dict:
-    """Run cmd; wall time, exit code, stdout, stderr and the child's own ru_maxrss (os.wait4)."""
+    """Run cmd; wall time, exit code, stdout, stderr, the child's own ru_maxrss (os.wait4: the
+    largest single process of its tree) and the peak of its whole tree's resident memory (sampled
+    every 10 ms: the CLI and its solver process together)."""
     with tempfile.TemporaryFile() as fo, tempfile.TemporaryFile() as fe:
         t = time.perf_counter()
         p = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env, cwd=REPO)
         killer = threading.Timer(timeout, p.kill)
         killer.start()
+        tree_peak = [0.0]
+        done = threading.Event()
+
+        def sample():
+            while not done.wait(0.01):
+                tree_peak[0] = max(tree_peak[0], _tree_rss_mb(p.pid))
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
         try:
             _, status, ru = os.wait4(p.pid, 0)
         finally:
             killer.cancel()
+            done.set()
+            sampler.join()
         wall = time.perf_counter() - t
         p.returncode = os.waitstatus_to_exitcode(status)
         fo.seek(0)
         fe.seek(0)
-        return {"wall_s": wall, "rc": p.returncode, "maxrss_mb": ru.ru_maxrss / 1024.0,
+        return {"wall_s": wall, "rc": p.returncode, "maxrss_mb": ru.ru_maxrss / 1024.0, "tree_peak_mb": tree_peak[0],
                 "stdout": fo.read().decode(errors="replace"), "stderr": fe.read().decode(errors="replace")}
 
 
@@ -286,7 +314,8 @@ def bench_cli(mesh: Path, runs: int) -> dict:
         for i in range(runs):
             before = _count_files(cache) + _count_files(aot)
             res = run_child(_cli_command() + ["rig", str(mesh), "-o", os.path.join(tmp, f"run{i}")])
-            rec = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"], "cache_entries_before": before,
+            rec = {"wall_s": res["wall_s"], "rc": res["rc"], "maxrss_mb": res["maxrss_mb"],
+                   "tree_peak_mb": res["tree_peak_mb"], "cache_entries_before": before,
                    "cache_entries_added": _count_files(cache) + _count_files(aot) - before}
             if res["rc"] != 0:
                 rec["error"] = (res["stderr"].strip().splitlines() or [""])[-1][:300]
@@ -294,6 +323,7 @@ def bench_cli(mesh: Path, runs: int) -> dict:
     out["runs"] = timed
     out["median_wall_s"] = statistics.median(r["wall_s"] for r in timed)
     out["peak_rss_mb"] = max(r["maxrss_mb"] for r in timed)
+    out["tree_peak_mb"] = max(r["tree_peak_mb"] for r in timed)
     out["rc"] = timed[-1]["rc"]
     out["error"] = timed[-1].get("error")
     # a run that added entries compiled something: the cache was cold for it
@@ -457,7 +487,7 @@ def _short_status(s: str) -> str:
 
 def timings_table(res: dict) -> str:
     rows = ["| mesh | verts | status | warm total s | warm CPU s | load | discretize | embed | refine | skin | first call s "
-            "| cold CLI s | CLI empty cache s | peak MB (1 rig / warm) | CLI peak MB | Pinocchio s | Pinocchio MB "
+            "| cold CLI s | CLI empty cache s | peak MB (1 rig / warm) | CLI peak MB (largest / all) | Pinocchio s | Pinocchio MB "
             "| warm/P | cold/P |",
             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, m in res["meshes"].items():
@@ -471,7 +501,7 @@ def timings_table(res: dict) -> str:
             _f(mt.get("total")), _f(w.get("median_cpu_s")), _f(mt.get("load")), _f(mt.get("discretize")), _f(mt.get("embed")),
             _f(mt.get("refine")), _f(mt.get("skin")), _f(w.get("first_call_s")), cli if c else "–", _f(er.get("wall_s")),
             f"{_f(w.get('peak_rss_first_mb'), 0)} / {_f(w.get('peak_rss_warm_mb'), 0)}",
-            _f(c.get("peak_rss_mb"), 0), _f(p.get("wall_s")), _f(p.get("peak_rss_mb"), 0),
+            f"{_f(c.get('peak_rss_mb'), 0)} / {_f(c.get('tree_peak_mb'), 0)}", _f(p.get("wall_s")), _f(p.get("peak_rss_mb"), 0),
             _f(m.get("ratio_warm_pinocchio")), _f(m.get("ratio_cold_pinocchio"))]) + " |")
     return "\n".join(rows)
 
@@ -547,8 +577,9 @@ def render_markdown(res: dict) -> tuple[str, str, str]:
         f"({_cache_dir()}, with the refinement's ahead-of-time copy beside it; \"(k compiled)\" marks runs that added cache entries, i.e. found the cache cold; "
         "no mark: the cache was warm for every run). CLI empty cache: one such process with an empty, "
         "private cache (a first-ever start, which compiles). Peak MB: VmHWM of a fresh process that imports diffrig and rigs once / of the "
-        "warmed process over the timed runs (high-water mark reset in between); CLI peak: ru_maxrss of the "
-        "CLI process. Pinocchio: its recorded `AttachWeights` process (embedding and bone-heat skinning, as "
+        "warmed process over the timed runs (high-water mark reset in between); CLI peak: the largest single "
+        "process (ru_maxrss from wait4: the command or its solver child) / the command and its child together (their "
+        "resident memory summed, sampled every 10 ms). Pinocchio: its recorded `AttachWeights` process (embedding and bone-heat skinning, as "
         "diffrig's totals include its own bone heat; measured single-threaded on another 2-core machine).")
     accuracy_md = accuracy_tables(res) + "\n\nError = |joint - ground truth| / (mesh Y extent) × 100. " \
         "Pinocchio joints mapped by anatomy (its \"l\" joints lie at -X, the character's right)."

@@ -171,7 +171,7 @@ def medial_samples(grid: Grid, inside: np.ndarray, dirs: np.ndarray, min_depth: 
         both = np.zeros(inside.shape, bool)
         both[tuple(lo)] = inside[tuple(lo)] & inside[tuple(hi)]
         i = np.flatnonzero(both)
-        j = i + inside.strides[axis]  # the next point along the axis (a bool array's strides are 1-byte)
+        j = i + int(np.prod(inside.shape[axis + 1:]))  # the next point along the axis (C order)
         split = (flat_dirs[i] * flat_dirs[j]).sum(-1) <= 0.0
         medial[i[split]] = True
         medial[j[split]] = True

@@ -311,9 +311,9 @@ def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertic
 
 
 def arg_spec(sk: Skeleton, field_side: int = FIELD_SIDE) -> list:
-    """[(shape, dtype string)] of the leaves of `build_arrays`'s (params, data) and of y0 for this
-    skeleton at the default grid resolution, known before any mesh is read (a solver compiled for
-    them in advance serves the rig; see `prepare_solve`)."""
+    """[(shape, dtype string)] of the leaves of `build`'s (params, data) (the fields padded to the
+    cube) and of y0 for this skeleton at the default grid resolution, known before any mesh is read:
+    a solve compiled for them in advance serves the rig (`prepare_solve`)."""
     n = len(sk)
     shaped = lambda *shape: np.broadcast_to(np.float32(0), shape)
     data = RefineData(
