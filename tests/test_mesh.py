@@ -423,3 +423,26 @@ def test_enclosing_section_picks_the_loop_around_the_point():
     sec = enclosing_section(v, f, [0.05, 0.1, 0.0], [0.3, 1.0, 0.0])
     np.testing.assert_allclose(sec.centroid[[0, 2]], [0.0, 0.0], atol=2e-3)
     assert enclosing_section(v, f, [0.3, 0.0, 0.0], [0.0, 1.0, 0.0]) is None  # between the tubes
+
+
+@pytest.mark.parametrize("relative", ["meshes/open/human_half_male.obj", "meshes/cesium/CesiumMan.obj"])
+def test_inside_is_the_accurate_winding_number(relative):
+    """SurfaceQueries.inside (a quick winding number, redone at full accuracy near 1/2) agrees with
+    the full-accuracy winding number on the grid points next to an open and a split surface (those
+    the discretization asks about), where the quick pass alone does not."""
+    import scipy.ndimage as ndi
+
+    from diffrig.discretize import grid_points, surface_voxels
+    from diffrig.mesh import surface_queries
+
+    m = load_mesh(shared_file(relative), repair=False)
+    v, f = m.vertices, m.faces
+    h = float(np.ptp(v, axis=0).max()) / 128
+    origin = v.min(0) - 3 * h
+    shape = tuple(int(n) for n in np.ceil(np.ptp(v, axis=0) / h).astype(int) + 7)
+    near = ndi.binary_dilation(surface_voxels(v, f, origin, h, shape), iterations=1)
+    pts = grid_points(np.flatnonzero(near), origin, h, shape)
+    q = surface_queries(v, f)
+    accurate = q.winding_number(pts) > 0.5
+    np.testing.assert_array_equal(q.inside(pts), accurate)
+    assert ((q.winding_number(pts, 1.0) > 0.5) != accurate).sum() > 10

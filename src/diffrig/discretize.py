@@ -140,7 +140,7 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
 
     from .mesh import surface_queries
 
-    winding = lambda flat: surface_queries(v, f).winding_number(grid_points(flat, origin, h, shape)) > 0.5
+    winding = lambda flat: surface_queries(v, f).inside(grid_points(flat, origin, h, shape))
     near = ndi.binary_dilation(surface_voxels(v, f, origin, h, shape), iterations=1)
     inside = np.zeros(shape, bool)
     flat_near = np.flatnonzero(near)

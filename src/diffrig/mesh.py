@@ -248,6 +248,9 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+INSIDE_MARGIN = 0.3  # |w - 1/2| under which SurfaceQueries.inside re-evaluates a quick winding number
+
+
 class SurfaceQueries:
     """Inside and distance queries against one triangle mesh, through libigl's fast-winding-number
     BVH (Barill et al. 2018) and AABB tree, each built once on first use and reused: a rig asks
@@ -259,14 +262,29 @@ class SurfaceQueries:
         self._bvh = None
         self._aabb = None
 
-    def winding_number(self, points) -> np.ndarray:
-        """Generalised winding number at each point (≈1 inside, ≈0 outside, also for open meshes)."""
+    def winding_number(self, points, accuracy: float = 2.0) -> np.ndarray:
+        """Generalised winding number at each point (≈1 inside, ≈0 outside, also for open meshes);
+        accuracy: Barill et al.'s β (libigl's default 2; smaller is faster and coarser)."""
         import igl
 
         if self._bvh is None:
             self._bvh = igl.FastWindingNumberBVH()
             self._bvh.init(self.v, self.f, 2)
-        return self._bvh.winding_number(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3), 2.0)
+        return self._bvh.winding_number(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3),
+                                        float(accuracy))
+
+    def inside(self, points) -> np.ndarray:
+        """Whether each point is inside: winding number > 1/2 at the default accuracy (β = 2).
+
+        A quick pass at β = 1 (about 4× faster) settles every point it puts farther than
+        INSIDE_MARGIN from 1/2; only the others are evaluated at β = 2. On the shared meshes the two
+        passes differ by at most 0.2, and the result is β = 2's at every grid point tried."""
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        w = self.winding_number(p, 1.0)
+        unsure = np.flatnonzero(np.abs(w - 0.5) < INSIDE_MARGIN)
+        if len(unsure):
+            w[unsure] = self.winding_number(p[unsure], 2.0)
+        return w > 0.5
 
     def squared_distance(self, points):
         """(squared distances, closest faces, closest points) from each point to the surface."""

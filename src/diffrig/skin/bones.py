@@ -37,8 +37,7 @@ def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np
         return np.zeros(0)
     t = np.linspace(0.0, length, steps + 1)[1:]
     pts = origins[:, None, :] + t[None, :, None] * directions[:, None, :]
-    w = surface_queries(v, f).winding_number(pts).reshape(len(origins), -1)
-    out = w < 0.5
+    out = ~surface_queries(v, f).inside(pts).reshape(len(origins), -1)
     first = np.where(out.any(axis=1), out.argmax(axis=1), len(t) - 1)
     return t[first]
 
@@ -70,7 +69,7 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
         length = np.linalg.norm(bone, axis=1)
         q = np.ascontiguousarray(pos[leaves])
         queries = surface_queries(v, f)
-        inside = queries.winding_number(q) > 0.5
+        inside = queries.inside(q)
         depth = np.sqrt(queries.squared_distance(q)[0])
         extent = float(np.ptp(v, axis=0).max())
         ok = inside & (length > 0) & (depth > tail_depth * extent)
