@@ -61,21 +61,12 @@ def test_depth_sign_and_accuracy_on_grid(request, shape):
     clear = np.abs(a) > 1.0 * h
     assert (np.sign(depth[clear]) == np.sign(a[clear])).all()  # > 0 inside, < 0 outside
     assert (depth[a > 1.0 * h] > 0).sum() > 1000
-    # exact (closest point) inside and in a band of two (taxicab) grid steps around the inside
-    # voxels; grid points exactly on a face (the box's faces lie on grid planes) may fall on either
-    # side, so the band's accuracy is checked on the capsule
+    # exact (closest point) inside; outside, beyond a narrow band, a distance transform to the inside
+    # voxels (off by up to sqrt(3) h at corners); grid points exactly on a face (the box's top and
+    # bottom lie on grid planes) may fall on either side
     inside = a > 0.5 * h
     assert np.abs(depth[inside] - a[inside]).max() < 1.5 * h
-    band = a > -1.0 * h
-    if shape == "capsule":
-        assert np.abs(depth[band] - a[band]).max() < 2.0 * h
-    # beyond the band, the taxicab distance to the inside voxels: never nearer than the surface (by
-    # more than a step), at most sqrt(3) times as far (plus the inside voxels' own offset from the
-    # surface), and deeper the farther out
-    out = a < -0.5 * h
-    far, got = -a[out], -depth[out]
-    assert (got >= far - 1.5 * h).all() and (got <= np.sqrt(3) * (far + 2.0 * h)).all()
-    assert np.corrcoef(far, got)[0, 1] > 0.85  # measured 0.90 on the box (its corners), higher on the capsule
+    assert np.abs(depth - a).max() < 2.0 * h
 
 
 @pytest.mark.parametrize("point", [(0, 0, 0), (0.05, 0, 0.2), (0, 0.09, -0.3), (0, 0, 0.42),

@@ -7,7 +7,7 @@ ray-parity inside test; that is 60-75 % of its run time and fails on open or mul
   segmentation using generalized winding numbers"; fast approximation of Barill et al. 2018), evaluated
   on a regular grid with libigl: robust to holes, seams and several components;
 - exact unsigned distance (closest point on the triangles, libigl AABB tree) only at inside grid
-  points and a narrow band around them; farther outside the taxicab distance to the inside suffices;
+  points and a narrow band around them; far outside a Euclidean distance transform suffices;
 - medial samples: inside grid points whose closest-point directions disagree with a neighbour's by
   more than 90° (Pinocchio's code criterion, dot ≤ 0), i.e. a discrete shrinking-ball test;
 - spheres packed greedily largest first, a graph between overlapping / Gabriel-adjacent spheres
@@ -94,11 +94,11 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     pts = grid_points(exact, origin, h, shape)
     d2, _, closest = surface_queries(v, f).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
-    # beyond the band only the sign is read, and the way back in (the refinement's penalty on bone
-    # samples outside): the taxicab distance to the inside, in grid steps (≥ 3 there: the band is
-    # the 2-step taxicab dilation), 8× cheaper than the Euclidean transform
-    far = ndi.distance_transform_cdt(~inside, metric="taxicab").astype(np.float32) * np.float32(h)
-    depth = -far.ravel()
+    # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
+    # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
+    # made bone heat's deformation error up to 1.7 % worse)
+    far = ndi.distance_transform_edt(~inside) * h
+    depth = -far.ravel().astype(np.float32)
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
     dirs = np.zeros((depth.size, 3), np.float32)
