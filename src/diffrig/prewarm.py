@@ -7,7 +7,7 @@ the mesh and searching for the embedding, which needs no JAX. `SolverProcess` st
 process (`python -m diffrig.prewarm`) that does the first while the parent does the second; the
 parent then sends `refine.build_arrays`' numpy arrays through a pipe and gets the solve's outputs
 back. The parent never imports JAX. Anything that goes wrong in the child (it cannot start, dies,
-answers garbage) makes `solve` return None, and `refine.refine` solves in-process as before.
+answers garbage) makes the call return None, and `refine.refine` solves in-process as before.
 
 Messages are pickles over the child's stdin / stdout, between two processes of the same program.
 """
