@@ -179,15 +179,14 @@ def _parse_numbers(text: str, dtype) -> np.ndarray | None:
 
 
 def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
-    if path.lower().endswith(".obj"):
-        arrays = read_obj(path)
-        if arrays is not None:
-            v, f = arrays
-            if len(v) == 0:
-                raise MeshError(path, "mesh has no vertices")
-            if len(f) == 0:
-                raise MeshError(path, "mesh has no triangle faces (only points)")
-            return v, f
+    arrays = read_obj(path) if path.lower().endswith(".obj") else None
+    v, f = _read_with_trimesh(path) if arrays is None else arrays
+    if len(f) == 0:
+        raise MeshError(path, "mesh has no vertices" if len(v) == 0 else "mesh has no triangle faces (only points)")
+    return v, f
+
+
+def _read_with_trimesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
     try:
@@ -199,13 +198,8 @@ def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(path, f"cannot read mesh ({msg[:120]})") from None
     if not hasattr(loaded, "vertices"):
         raise MeshError(path, "file holds no triangle mesh")
-    if not hasattr(loaded, "faces") or len(loaded.faces) == 0:
-        if len(loaded.vertices) == 0:
-            raise MeshError(path, "mesh has no vertices")
-        raise MeshError(path, "mesh has no triangle faces (only points)")
-    v = np.asarray(loaded.vertices, dtype=np.float64)
-    f = np.asarray(loaded.faces, dtype=np.int64)
-    return v, f
+    faces = loaded.faces if hasattr(loaded, "faces") else np.zeros((0, 3))
+    return np.asarray(loaded.vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
 
 
 def weld(vertices: np.ndarray, faces: np.ndarray, tol: float):
