@@ -96,15 +96,20 @@ PINOCCHIO_LANDMARKS = {"hips": 2, "left_hip": 8, "left_knee": 9, "left_ankle": 1
 
 # ------------------------------------------------------------------------------------------- worker
 
-def _vm_hwm_mb() -> float | None:
+def _status_mb(field: str, pid="self") -> float | None:
+    """A memory field of /proc/PID/status (e.g. VmHWM, VmRSS) in MB, or None where unreadable."""
     try:
-        with open("/proc/self/status") as fh:
+        with open(f"/proc/{pid}/status") as fh:
             for line in fh:
-                if line.startswith("VmHWM:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
-    except OSError:
+    except (OSError, ValueError):
         pass
     return None
+
+
+def _vm_hwm_mb() -> float | None:
+    return _status_mb("VmHWM")
 
 
 def _reset_hwm() -> bool:
@@ -206,9 +211,8 @@ def _tree_rss_mb(pid: int) -> float:
     total, todo = 0.0, [pid]
     while todo:
         p = todo.pop()
+        total += _status_mb("VmRSS", p) or 0.0
         try:
-            with open(f"/proc/{p}/status") as fh:
-                total += next((float(ln.split()[1]) for ln in fh if ln.startswith("VmRSS:")), 0.0) / 1024.0
             with open(f"/proc/{p}/task/{p}/children") as fh:
                 todo += [int(c) for c in fh.read().split()]
         except (OSError, ValueError):

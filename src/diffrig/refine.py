@@ -485,12 +485,12 @@ def _export(args, max_steps: int) -> bytes:
     return jax.export.export(fn, disabled_checks=checks)(*args).serialize()
 
 
-def _aot_call(cache: Path, args, max_steps: int):
+def _aot_call(cache: Path, args, max_steps: int, key: str | None = None):
     """The solve for `args`' shapes (arrays or jax.ShapeDtypeStructs) from its exported copy in
-    `cache`, made there on first use; kept in memory per shape key."""
+    `cache`, made there on first use; kept in memory under `key` (`_aot_key`'s, computed if None)."""
     import jax
 
-    key = _aot_key(args, max_steps)
+    key = _aot_key(args, max_steps) if key is None else key
     call = _AOT.get(key)
     if call is None:
         path = cache / f"refine-{key}.jaxexport"
@@ -528,7 +528,7 @@ def prepare_solve(spec: list, n_params: int, max_steps: int = 100) -> bool:
     args = (leaves[:n_params], leaves[n_params:-1], leaves[-1])
     try:
         key = _aot_key(args, max_steps)
-        _AOT[key] = compiled = _aot_call(Path(aot), args, max_steps).lower(*args).compile()
+        _AOT[key] = compiled = _aot_call(Path(aot), args, max_steps, key).lower(*args).compile()
         # one run on zeros (all weights 0: converged at the first step) sets up the program's
         # buffers and threads, ~0.05 s that the first real solve would otherwise spend
         zeros = [np.zeros(leaf.shape, leaf.dtype) for leaf in leaves]
