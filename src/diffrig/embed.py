@@ -13,9 +13,9 @@ Changes against Pinocchio:
 - a leaf is placed at its extremity's surface tip, not at the sphere centre;
 - shapes without two separate, thin legs are refused as not humanoid (`humanoid_problem`).
 
-All penalties are computed for all candidates of a joint at once (vectorised over spheres), and the
-lower bounds of a joint's children for every candidate of an expanded state in one block
-(vectorised over parent spheres too).
+All parent-only penalties of a joint are computed once, for every candidate under every sphere its
+parent may take, in one block vectorised over both (a few hundred spheres: tens of thousands of
+paths); A* then reads its terms and lower bounds from those blocks.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ WEIGHTS = {
 REJECT = np.inf
 LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
+BLOCK_PATHS = 32768  # parent-candidate paths per `pair_block` call when a joint's block is computed
 
 
 @dataclass(frozen=True)
@@ -108,9 +109,9 @@ class _Problem:
         self.adj_pad = np.full((self.n, width), -1, np.int64)  # neighbours, -1 padded
         for i, a in enumerate(self.adj):
             self.adj_pad[i, :len(a)] = a
-        self._pair_cache: dict = {}
+        self._blocks: dict = {}
+        self._membership: dict = {}
         self._path_cache: dict = {}
-        self._lb_cache: dict = {}
 
     # ------------------------------------------------------------------ paths and sub-bones
     def path(self, a: int, b: int) -> np.ndarray:
@@ -247,41 +248,57 @@ class _Problem:
         total = np.where(worst > 1, REJECT, total)
         return {"total": total, "terms": out, "nodes": nodes.reshape(S, C, -1)}
 
-    def pair_terms(self, k: int, sp: int) -> dict:
-        """`pair_block` for one parent sphere, with each candidate path's membership: (C, n) the
-        position of each sphere along the path from sp (-1 if not on it)."""
-        key = (k, sp)
-        hit = self._pair_cache.get(key)
+    def block(self, k: int) -> dict:
+        """`pair_block` of joint k for every sphere its parent may take, computed once (in chunks of
+        at most BLOCK_PATHS parent-candidate paths): "total", "terms" and "nodes" as there, "row":
+        each sphere's row (-1 where the parent cannot take it), "lower": each row's cheapest
+        candidate, the A* lower bound of joint k under that parent sphere."""
+        hit = self._blocks.get(k)
         if hit is not None:
             return hit
-        block = self.pair_block(k, np.array([sp]))
-        nodes = block["nodes"][0]
-        n_cand = len(self.cands[k])
-        valid = nodes >= 0
-        mem = np.full((n_cand, self.n), -1, np.int32)
-        rows = np.repeat(np.arange(n_cand), nodes.shape[1])
-        cols = np.tile(np.arange(nodes.shape[1]), n_cand)
-        ok = valid.ravel()
-        mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
-        res = {"total": block["total"][0], "terms": {t: v[0] for t, v in block["terms"].items()},
-               "membership": mem}
-        self._pair_cache[key] = res
-        self._lb_cache.setdefault(key, float(res["total"].min()) if n_cand else REJECT)
+        sps = self.cands[self.red.parents[k]]
+        C = len(self.cands[k])
+        row = np.full(self.n, -1, np.int64)
+        row[sps] = np.arange(len(sps))
+        if C == 0:
+            res = {"total": np.zeros((len(sps), 0)), "terms": {}, "nodes": np.zeros((len(sps), 0, 0), np.int64),
+                   "row": row, "lower": np.full(len(sps), REJECT)}
+            self._blocks[k] = res
+            return res
+        step = max(1, BLOCK_PATHS // C)
+        parts = [self.pair_block(k, sps[i:i + step]) for i in range(0, len(sps), step)]
+        L = max(b["nodes"].shape[2] for b in parts)
+        nodes = np.concatenate([np.pad(b["nodes"], ((0, 0), (0, 0), (0, L - b["nodes"].shape[2])),
+                                       constant_values=-1) for b in parts])
+        total = np.concatenate([b["total"] for b in parts])
+        terms = {t: np.concatenate([b["terms"][t] for b in parts]) for t in parts[0]["terms"]}
+        res = {"total": total, "terms": terms, "nodes": nodes, "row": row, "lower": total.min(axis=1)}
+        self._blocks[k] = res
         return res
 
-    def lower_bounds(self, k: int, sps) -> None:
-        """Fill the lower-bound cache of joint k for every parent sphere in sps (one `pair_block`
-        for those not yet known)."""
-        todo = np.unique([s for s in np.asarray(sps, np.int64).tolist() if (k, s) not in self._lb_cache])
-        if not len(todo):
-            return
-        if not len(self.cands[k]):
-            for s in todo:
-                self._lb_cache[(k, int(s))] = REJECT
-            return
-        low = self.pair_block(k, todo)["total"].min(axis=1)
-        for s, v in zip(todo.tolist(), low.tolist()):
-            self._lb_cache[(k, s)] = v
+    def pair_terms(self, k: int, sp: int) -> dict:
+        """Joint k's row of `block` under parent sphere sp, with each candidate path's membership:
+        (C, n) the position of each sphere along the path from sp (-1 if not on it)."""
+        b = self.block(k)
+        i = b["row"][sp]
+        mem = self._membership.get((k, sp))
+        if mem is None:
+            nodes = b["nodes"][i]
+            n_cand = len(self.cands[k])
+            valid = nodes >= 0
+            mem = np.full((n_cand, self.n), -1, np.int32)
+            rows = np.repeat(np.arange(n_cand), nodes.shape[1])
+            cols = np.tile(np.arange(nodes.shape[1]), n_cand)
+            ok = valid.ravel()
+            mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
+            self._membership[(k, sp)] = mem
+        return {"total": b["total"][i], "terms": {t: v[i] for t, v in b["terms"].items()},
+                "membership": mem}
+
+    def lower_bound(self, k: int, sp):
+        """A* lower bound of joint k under parent sphere sp (an int, or an array of spheres)."""
+        b = self.block(k)
+        return b["lower"][b["row"][sp]]
 
     @property
     def scale_h(self) -> float:
@@ -342,22 +359,17 @@ class _Problem:
         extra += WEIGHTS["disjoint"] * dis
         return extra
 
-    def lower_bound(self, k: int, sp: int) -> float:
-        lb = self._lb_cache.get((k, sp))
-        if lb is None:
-            self.lower_bounds(k, [sp])
-            lb = self._lb_cache[(k, sp)]
-        return lb
 
-
-def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expansions: int = 200_000):
+def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expansions: int = 200_000,
+          problem: "_Problem | None" = None):
     """Best placement of the reduced skeleton's joints on spheres (A* with Pinocchio's pruning).
 
-    Returns (spheres per reduced joint, penalty, expanded states) or None if every embedding's penalty
-    reaches `threshold`.
+    Returns (spheres per reduced joint, penalty, expanded states, problem) or None if every
+    embedding's penalty reaches `threshold`; `problem` (its precomputed terms) may be passed back in
+    for another threshold.
     """
     red = reduce(sk)
-    prob = _Problem(disc, sk, red)
+    prob = _Problem(disc, sk, red) if problem is None else problem
     K = len(red.joints)
     heap: list = []
     counter = 0
@@ -375,18 +387,17 @@ def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expans
         pt = prob.pair_terms(m, placed[red.parents[m]])
         total = pt["total"] + prob.state_terms(m, placed, pt)
         ok = np.flatnonzero(np.isfinite(total) & (cost + total < threshold))
-        for j in range(m + 1, K):
-            if red.parents[j] == m:  # its parent sphere is the candidate: one batch for all of them
-                prob.lower_bounds(j, prob.cands[m][ok])
-        for ci in ok:
-            new = placed + (int(prob.cands[m][ci]),)
-            g = cost + float(total[ci])
-            h = 0.0
-            for j in range(m + 1, K):
-                if red.parents[j] <= m:
-                    h += prob.lower_bound(j, new[red.parents[j]])
-            if g + h < threshold:
-                heapq.heappush(heap, (g + h, g, counter, new))
+        spheres = prob.cands[m][ok]
+        g = cost + total[ok]
+        h = np.zeros(len(ok))
+        for j in range(m + 1, K):  # the placed joints' unplaced children, for every candidate at once
+            if red.parents[j] == m:
+                h = h + prob.lower_bound(j, spheres)
+            elif red.parents[j] < m:
+                h = h + prob.lower_bound(j, placed[red.parents[j]])
+        for s, gs, fs in zip(spheres.tolist(), g.tolist(), (g + h).tolist()):
+            if fs < threshold:
+                heapq.heappush(heap, (fs, gs, counter, placed + (s,)))
                 counter += 1
     return None
 
@@ -395,9 +406,9 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
           thresholds=(1.0, 2.0, 5.0)) -> Embedding:
     """Discrete embedding of every template joint: A* on the reduced skeleton, then the dropped joints
     back along the graph's shortest paths at the template's bone-length fractions."""
-    res = None
+    res, prob = None, _Problem(disc, sk, reduce(sk))
     for th in thresholds:
-        res = astar(disc, sk, threshold=th)
+        res = astar(disc, sk, threshold=th, problem=prob)
         if res is not None:
             break
     if res is None:
