@@ -259,3 +259,43 @@ def test_four_influence_truncation_is_continuous():
     np.testing.assert_allclose(dense(np.array([[0.5, 0.5, 0, 0, 0]])), [[0.5, 0.5, 0, 0, 0]], atol=1e-7)
     tie = dense(np.full((1, 5), 0.2))  # every kept weight would vanish: the plain top 4
     assert (tie > 0).sum() == 4 and np.allclose(tie.sum(), 1)
+
+
+def test_heat_factorisation_solves_like_superlu_defaults(small_mesh_path):
+    """`heat.factorise` (symmetric ordering, diagonal pivots) solves a real heat system as SuperLU's
+    defaults do, and still exchanges rows where a diagonal pivot is zero."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    from diffrig.skin.heat import factorise
+
+    m = diffrig.load_mesh(small_mesh_path)
+    v, f = m.vertices, m.faces
+    rng = np.random.default_rng(3)
+    heated = rng.uniform(0, 100, len(v)) * (rng.uniform(size=len(v)) < 0.5)
+    A = (-cotangent_laplacian(v, f) + sp.diags(mass_matrix(v, f).diagonal() * heated)).tocsc()
+    b = rng.uniform(size=(len(v), 4))
+    x = factorise(A).solve(b)
+    np.testing.assert_allclose(x, splu(A).solve(b), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(A @ x, b, atol=1e-9)
+    swap = sp.csc_matrix(np.array([[0.0, 1.0], [1.0, 0.0]]))  # needs a row exchange
+    np.testing.assert_allclose(factorise(swap).solve(np.array([2.0, 3.0])), [3.0, 2.0])
+
+
+def test_point_segment_distance_matches_projecting_each_point():
+    """Distances and closest-point parameters against a plain per-point projection, for points near
+    and far, segments of any direction and a zero-length one."""
+    from diffrig.skin.bones import point_segment_distance
+
+    rng = np.random.default_rng(5)
+    a = rng.uniform(-0.4, 0.4, (9, 3))
+    b = a + rng.normal(0.0, 0.1, (9, 3))
+    b[4] = a[4]  # a point-like segment
+    p = np.concatenate([rng.uniform(-0.5, 0.5, (200, 3)), a[:3] + 1e-4, 0.5 * (a[5:8] + b[5:8])])
+    d, t = point_segment_distance(p, a, b)
+    for i, x in enumerate(p):
+        for s in range(len(a)):
+            ab = b[s] - a[s]
+            ts = 0.0 if not ab.any() else float(np.clip(np.dot(x - a[s], ab) / np.dot(ab, ab), 0.0, 1.0))
+            assert t[i, s] == pytest.approx(ts, abs=1e-12)
+            assert d[i, s] == pytest.approx(np.linalg.norm(x - (a[s] + ts * ab)), abs=3e-8)

@@ -5,8 +5,9 @@ heated by its nearest *visible* bone:  (-L + M H) w_j = M H p_j, with L the cota
 lumped mass, H_ii = Σ c / d_ib² over the nearest bones b of vertex i (bones within 1.0001× the nearest
 share) that are visible from it, and p_ij the share of H_ii that belongs to joint j. A vertex whose
 nearest bone is hidden gets no heat and takes its weights from diffusion alone (Pinocchio's rule; trying
-farther visible bones instead was measured worse against ground-truth weights). One sparse LU factorisation is
-reused for every joint; the weights are clipped to [0, 1], values ≤ 1e-8 dropped and rows normalised.
+farther visible bones instead was measured worse against ground-truth weights). One sparse LU
+factorisation (`factorise`) is reused for every joint; the weights are clipped to [0, 1], values
+≤ 1e-8 dropped and rows normalised.
 
 Visibility: the segment from a vertex to its closest point on the bone must stay inside the mesh
 (the sampled depth field ≥ -tolerance), and the bone must lie behind the surface as seen along the
@@ -62,18 +63,17 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     area, (−2L + 6MH) = 2(−L + 3MH). Measured: c = 3 reproduces its deformation error on
     mh_female_child to 0.1 %.
     """
-    from scipy.sparse.linalg import splu
-
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     n = len(v)
     extent = float(np.ptp(v, axis=0).max())
-    dist, closest = point_segment_distance(v, bones.start, bones.end)
+    dist, t = point_segment_distance(v, bones.start, bones.end)
     dist = np.maximum(dist, 1e-5 * extent)
     k = min(candidates, len(bones))
     order = np.argsort(dist, axis=1)[:, :k]
     d_k = np.take_along_axis(dist, order, 1)
-    q_k = np.take_along_axis(closest, order[..., None], 1)
+    t_k = np.take_along_axis(t, order, 1)
+    q_k = bones.start[order] + t_k[..., None] * (bones.end - bones.start)[order]  # closest points
     tied = d_k <= SHARE * d_k[:, :1]
     rows, cols_k = np.nonzero(tied)  # only the nearest (and tied) bones are tested (Pinocchio)
     share = np.zeros_like(tied)
@@ -99,8 +99,18 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     A = (-cotangent_laplacian(v, f) + sp.diags(M * H)).tocsc()
     cols = np.flatnonzero(rhs.any(axis=0))
     w = np.zeros((n, n_joints))
-    w[:, cols] = splu(A).solve(np.ascontiguousarray(M[:, None] * rhs[:, cols]))
+    w[:, cols] = factorise(A).solve(np.ascontiguousarray(M[:, None] * rhs[:, cols]))
     return normalise(w), diag
+
+
+def factorise(A):
+    """Sparse LU of the heat system (−L + MH), symmetric positive definite where every component
+    is heated: ordered on A + Aᵀ, preferring diagonal pivots (SuperLU's symmetric mode; 20 % faster
+    than its default column ordering on the 13k-vertex meshes, the same solution to 1e-13; SuperLU
+    still exchanges rows where a diagonal pivot is zero)."""
+    from scipy.sparse.linalg import splu
+
+    return splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
 def normalise(w) -> np.ndarray:
