@@ -446,3 +446,19 @@ def test_inside_is_the_accurate_winding_number(relative):
     accurate = q.winding_number(pts) > 0.5
     np.testing.assert_array_equal(q.inside(pts), accurate)
     assert ((q.winding_number(pts, 1.0) > 0.5) != accurate).sum() > 10
+
+
+def test_unique_rows_is_numpys_unique_over_rows():
+    """Packed keys give np.unique's first indices and groups, for negative and repeated rows, and
+    for ranges too wide to pack (the fallback)."""
+    from diffrig.mesh import unique_rows
+
+    rng = np.random.default_rng(2)
+    small = rng.integers(-5, 6, (3000, 3))
+    wide = small * 10 ** 7  # spans whose product is beyond 2^62: not packable
+    for a in (small, wide, small[:1]):
+        _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
+        got_first, got_inverse = unique_rows(a)
+        np.testing.assert_array_equal(got_first, first)
+        np.testing.assert_array_equal(got_inverse, inverse.ravel())
+    assert len(unique_rows(small)[0]) < len(small)  # there were repeats to merge
