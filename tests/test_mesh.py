@@ -96,12 +96,12 @@ def test_obj_reader_gives_trimeshs_mesh(relative):
 
 
 def test_obj_reader_statements(tmp_path):
-    """Negative indices, v/vt/vn corners, a w coordinate, mixed polygons (fans) and ignored
-    statements; files it cannot read go to trimesh (None)."""
+    """Negative indices, v/vt/vn corners, a w coordinate, mixed polygons (fans), runs of spaces and
+    tabs, and ignored statements; files it cannot read go to trimesh (None)."""
     from diffrig.mesh import read_obj
 
     text = ("# comment\nmtllib m.mtl\no body\nv 0 0 0 1\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
-            "g a\nusemtl x\ns off\nf 1/1/1 2/1/1 3/1/1\nf -4//1 -2//1 -1//1\nv 0 0 1\nv 2 0 0\n"
+            "g a\nusemtl x\ns off\nf 1/1/1 \t2/1/1  3/1/1\t\nf -4//1\t-2//1\t \t-1//1\nv 0 0 1\nv 2 0 0\n"
             "f 1 2 3 4\nf 1 2 3 4 5 6\n")
     path = tmp_path / "m.obj"
     path.write_text(text)
