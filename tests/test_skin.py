@@ -130,6 +130,16 @@ def test_several_components_and_holes_do_not_fail():
     assert W[upper, 3].min() > 0.95 and W[upper, 3].mean() > 0.99  # its own bone, not the first bar's
     idx, val = w.top(4)
     assert idx.shape[1] == 4 and np.allclose(val.sum(1), 1, atol=1e-6)
+    # the skeleton-free operators made ahead (as `rig` does while the refinement solves) give the
+    # same weights; another mesh's operators do not
+    from diffrig.skin.heat import heat_operators
+
+    ahead = skin(mesh, sk, "heat", operators=heat_operators(mesh.vertices, mesh.faces))
+    np.testing.assert_array_equal(ahead.matrix, w.matrix)
+    assert ahead.diagnostics == w.diagnostics
+    other = mesh.vertices * np.array([1.0, 1.0, 3.0])  # same connectivity, other cotangents
+    assert not np.array_equal(skin(mesh, sk, "heat", operators=heat_operators(other, mesh.faces)).matrix,
+                              w.matrix)
 
 
 # ----------------------------------------------------------------------------------------- fitted

@@ -114,20 +114,19 @@ def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
 
 def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.ndarray:
     """Grid cells touched by the surface: each triangle sampled on a barycentric lattice finer than h."""
-    occ = np.zeros(shape, bool)
+    occ = np.zeros(int(np.prod(shape)), bool)
     tri = v[f]
     longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1), axis=1)
     levels = np.maximum(1, np.ceil(longest / (0.5 * h)).astype(int))
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
     for s in np.unique(levels):
-        t = tri[levels == s]
         i, j = np.meshgrid(np.arange(s + 1), np.arange(s + 1), indexing="ij")
         keep = i + j <= s
         a, b = i[keep] / s, j[keep] / s
-        pts = (t[:, None, 0] * (1 - a - b)[None, :, None] + t[:, None, 1] * a[None, :, None]
-               + t[:, None, 2] * b[None, :, None]).reshape(-1, 3)
+        pts = np.stack([1 - a - b, a, b], axis=1) @ tri[levels == s]  # (m, lattice, 3)
         idx = np.clip(np.round((pts - origin) / h).astype(int), 0, np.array(shape) - 1)
-        occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return occ
+        occ[idx @ strides] = True
+    return occ.reshape(shape)
 
 
 def inside_mask(v, f, origin, h, shape) -> np.ndarray:

@@ -127,29 +127,38 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     if e.threshold > 1.0:
         diag["embedding"]["warning"] = ("no embedding under Pinocchio's penalty bound 1; the best one "
                                         f"under {e.threshold:g} was used")
+    ops = None  # bone heat's skeleton-free part, made while the refinement solves
     if refine:
         from . import refine as refine_mod
 
         with _timed(timings, "refine", progress):
-            r = refine_mod.refine(d, template, positions, m.vertices, m.faces, solver=solver)
+            job = refine_mod.start(d, template, positions, m.vertices, m.faces, solver=solver)
+            if skin not in (None, "nearest"):  # the solve waits without the GIL meanwhile; this
+                from .skin.heat import heat_operators  # time counts here, not in "skin"
+
+                ops = heat_operators(m.vertices, m.faces)
+            r = job.result()
             positions = refine_mod.calibrate(r.positions, template, m.vertices, m.faces,
                                              d.grid.depth_at)
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
     sk = template.with_positions(m.to_input(positions))
-    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid, prior=skin_prior)
+    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid, prior=skin_prior,
+                    operators=ops)
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
 
 
-def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None, prior="auto"):
+def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None, prior="auto",
+          operators=None):
     if method is None:
         return None
     from . import skin as skin_mod
 
     with _timed(timings, "skin", progress):
-        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid, prior=prior)
+        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid, prior=prior,
+                          operators=operators)
     diag["skin"] = w.diagnostics
     return w
 

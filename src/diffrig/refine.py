@@ -374,9 +374,8 @@ def _bone_roles(sk: Skeleton, red, bones: np.ndarray):
 
 def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: int = NEIGHBOURS,
                            seed: int = 0) -> np.ndarray:
-    """(n_joints, k, 3): the k nearest of n_samples area-uniform surface samples to each joint."""
-    from scipy.spatial import cKDTree
-
+    """(n_joints, k, 3): the k nearest of n_samples area-uniform surface samples to each joint,
+    nearest first (found by brute force: a few dozen joints, cheaper than building a KD-tree)."""
     rng = np.random.default_rng(seed)
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -386,7 +385,10 @@ def surface_neighbourhoods(vertices, faces, joints, n_samples: int = 40000, k: i
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     t = tri[f]
     pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    _, idx = cKDTree(pts).query(joints, k=k)
+    j = np.asarray(joints, np.float64)
+    d2 = (j * j).sum(1)[:, None] - 2.0 * (j @ pts.T) + (pts * pts).sum(1)[None]
+    idx = np.argpartition(d2, k - 1, axis=1)[:, :k]
+    idx = np.take_along_axis(idx, np.argsort(np.take_along_axis(d2, idx, 1), axis=1), 1)
     return pts[idx]
 
 
@@ -677,12 +679,33 @@ def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np
     solver: optional callable with `solve_arrays`' arguments and outputs that solves elsewhere (the
     CLI's `prewarm.SolverProcess`, which has JAX loaded by then), returning None where it failed;
     it gets `build_arrays`' numpy arrays. Default (and fallback): `solve_arrays` in this process."""
+    return start(disc, sk, initial, vertices, faces, params, max_steps, solver).result()
+
+
+_SOLVE_THREAD = None
+
+
+def start(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
+          faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100,
+          solver=None):
+    """`refine` as a `concurrent.futures.Future` of its `Refinement`: the arrays are built in this
+    thread, the solve runs in a worker thread. Both JAX's solve and the solver process wait without
+    the GIL, so the caller can do other numpy work meanwhile (`pipeline.rig` prepares bone heat)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    global _SOLVE_THREAD
     p0, data = build_arrays(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
     y0 = _f32(initial)
-    out = solver(params, data, y0, max_steps) if solver is not None else None
-    if out is None:
-        out = solve_arrays(params, data, y0, max_steps)
-    x, steps, ok, e0, e1 = out
-    return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
-                      energy_after=float(e1), steps=int(steps), success=bool(ok))
+
+    def run() -> Refinement:
+        out = solver(params, data, y0, max_steps) if solver is not None else None
+        if out is None:
+            out = solve_arrays(params, data, y0, max_steps)
+        x, steps, ok, e0, e1 = out
+        return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
+                          energy_after=float(e1), steps=int(steps), success=bool(ok))
+
+    if _SOLVE_THREAD is None:
+        _SOLVE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="diffrig-solve")
+    return _SOLVE_THREAD.submit(run)

@@ -71,7 +71,7 @@ def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION, g
 
 
 def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float = 3.0,
-         fit_options: dict | None = None, grid=None, prior="auto") -> Weights:
+         fit_options: dict | None = None, grid=None, prior="auto", operators=None) -> Weights:
     """Skin weights for `skeleton` inside `mesh` (a `diffrig.Mesh`).
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
@@ -81,7 +81,8 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     for the visibility test, saving the coarse one otherwise made for it. prior ('fitted', 'auto'):
     a `prior.SkinPrior`, a prior's name or JSON path, 'auto' (a shipped prior naming every joint,
     if any) or None; the fit starts from, and stays close to, bone heat with the prior's
-    conventions applied (see prior.py).
+    conventions applied (see prior.py). operators: the mesh's `heat.heat_operators`, if already at
+    hand (`rig` makes them while the refinement solves).
     """
     if method not in METHODS + ("auto",):
         raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)} or auto)")
@@ -97,7 +98,7 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
         return Weights(nearest_joint(v, p), skeleton.names, "nearest", {"method": "nearest"})
     bones = skin_bones(skeleton.parents, p, v, f)
     depth_at, tol = visibility_field(v, f, grid=grid)
-    w, diag = bone_heat(v, f, bones, len(skeleton), depth_at, tol, heat=heat)
+    w, diag = bone_heat(v, f, bones, len(skeleton), depth_at, tol, heat=heat, operators=operators)
     diag["leaf_extensions"] = [skeleton.names[j] for j in bones.owner[bones.extension]]
     if method == "heat":
         return Weights(w, skeleton.names, "heat", diag)

@@ -18,6 +18,8 @@ nearest bone and reports it in the diagnostics.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -54,18 +56,39 @@ def visibility(vertices, normals, closest, depth_at, tolerance: float, *, sample
     return inside & face
 
 
+@dataclass(frozen=True)
+class HeatOperators:
+    """What bone heat needs of a mesh whatever the skeleton (computed ahead by `heat_operators`,
+    e.g. while the refinement solves): the cotangent Laplacian, the lumped mass (n,), unit vertex
+    normals (n, 3) and each vertex's connected component (n,)."""
+
+    laplacian: sp.csr_matrix
+    mass: np.ndarray
+    normals: np.ndarray
+    components: np.ndarray
+
+
+def heat_operators(vertices, faces) -> HeatOperators:
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    return HeatOperators(cotangent_laplacian(v, f), mass_matrix(v, f).diagonal(), vertex_normals(v, f),
+                         components(f, len(v)))
+
+
 def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance: float, *,
-              heat: float = 3.0, candidates: int = 8, facing: float = 0.0):
+              heat: float = 3.0, candidates: int = 8, facing: float = 0.0,
+              operators: HeatOperators | None = None):
     """Bone-heat weights (n_vertices, n_joints) float32 and a diagnostics dict.
 
     depth_at / tolerance: the inside test for visibility (see `visibility`); heat: c. Pinocchio's
     c = 1 is c = 3 here: its Laplacian sums full cotangents and scales heat by twice the one-ring
     area, (−2L + 6MH) = 2(−L + 3MH). Measured: c = 3 reproduces its deformation error on
-    mh_female_child to 0.1 %.
+    mh_female_child to 0.1 %. operators: this mesh's `heat_operators`, if already at hand.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     n = len(v)
+    ops = heat_operators(v, f) if operators is None else operators
     extent = float(np.ptp(v, axis=0).max())
     dist, t = point_segment_distance(v, bones.start, bones.end)
     dist = np.maximum(dist, 1e-5 * extent)
@@ -77,11 +100,11 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     tied = d_k <= SHARE * d_k[:, :1]
     rows, cols_k = np.nonzero(tied)  # only the nearest (and tied) bones are tested (Pinocchio)
     share = np.zeros_like(tied)
-    share[rows, cols_k] = visibility(v[rows], vertex_normals(v, f)[rows], q_k[rows, cols_k],
+    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], q_k[rows, cols_k],
                                      depth_at, tolerance, facing=facing)
     diag: dict = {"method": "heat", "fallback_components": []}
     seen = share.any(axis=1)
-    comp = components(f, n)
+    comp = ops.components
     for c in np.unique(comp):  # a component no bone can see: heat it from its nearest bones
         members = comp == c
         if not seen[members].any():
@@ -95,8 +118,8 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     rhs = np.zeros((n, n_joints))
     np.add.at(rhs, (np.repeat(np.arange(n), k), owner.ravel()), h_ib.ravel())
     H = h_ib.sum(axis=1)
-    M = mass_matrix(v, f).diagonal()
-    A = (-cotangent_laplacian(v, f) + sp.diags(M * H)).tocsc()
+    M = ops.mass
+    A = (-ops.laplacian + sp.diags(M * H)).tocsc()
     cols = np.flatnonzero(rhs.any(axis=0))
     w = np.zeros((n, n_joints))
     w[:, cols] = factorise(A).solve(np.ascontiguousarray(M[:, None] * rhs[:, cols]))
