@@ -462,3 +462,23 @@ def test_unique_rows_is_numpys_unique_over_rows():
         np.testing.assert_array_equal(got_first, first)
         np.testing.assert_array_equal(got_inverse, inverse.ravel())
     assert len(unique_rows(small)[0]) < len(small)  # there were repeats to merge
+
+
+def test_surface_queries_known_by_identity_for_a_meshs_read_only_arrays(small_mesh_path):
+    """A Mesh's arrays are read-only and find their search trees by identity; writable arrays by
+    their contents, so an edited copy gets trees of its own."""
+    from diffrig.mesh import clear_surface_queries, surface_queries
+
+    m = load_mesh(small_mesh_path)
+    assert not m.vertices.flags.writeable and not m.faces.flags.writeable
+    with pytest.raises(ValueError):
+        m.vertices[0, 0] = 1.0
+    clear_surface_queries()
+    q = surface_queries(m.vertices, m.faces)
+    assert surface_queries(m.vertices, m.faces) is q
+    copy = m.vertices.copy()  # writable: known by contents
+    assert surface_queries(copy, m.faces) is not q
+    assert surface_queries(copy.copy(), m.faces) is surface_queries(copy, m.faces)
+    copy[:, 0] += 0.1
+    moved = surface_queries(copy, m.faces)
+    assert moved.squared_distance(m.vertices[:5])[0].max() > 1e-4  # the edited surface's own trees

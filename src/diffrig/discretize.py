@@ -97,7 +97,7 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
     # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
     # made bone heat's deformation error up to 1.7 % worse)
-    far = ndi.distance_transform_edt(~inside) * h
+    far = distance_transform(~inside) * h
     depth = -far.ravel().astype(np.float32)
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
@@ -105,6 +105,18 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     dv = pts - closest
     dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
     return Grid(origin, h, depth.reshape(shape)), inside, dirs.reshape(*shape, 3)
+
+
+def distance_transform(mask: np.ndarray) -> np.ndarray:
+    """Euclidean distance (in voxels, float32) from each True voxel to the nearest False one, through
+    the `edt` package (seung-lab's implementation of Felzenszwalb & Huttenlocher 2012, "Distance
+    transforms of sampled functions"; 1.3-2× faster here than scipy.ndimage's, the same distances
+    to float32 precision). Without any False voxel: the grid's diagonal everywhere."""
+    import edt
+
+    if mask.all():
+        return np.full(mask.shape, np.float32(np.linalg.norm(mask.shape)))
+    return edt.edt(np.ascontiguousarray(mask), black_border=False, parallel=1)
 
 
 def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:

@@ -73,7 +73,7 @@ class Mesh:
     """A welded triangle mesh in the normalised frame.
 
     vertices: (n, 3) float64, normalised frame (input = vertices @ rotation.T / scale + offset... see to_input)
-    faces: (m, 3) int64 into vertices
+    faces: (m, 3) int64 into vertices (both read-only when made by `load_mesh` / `mesh_from_arrays`)
     input_to_vertex: (n_input,) int64, the welded vertex of each input vertex (-1 if unreferenced)
     """
 
@@ -311,12 +311,20 @@ _QUERIES: dict = {}
 
 
 def surface_queries(vertices, faces) -> SurfaceQueries:
-    """The `SurfaceQueries` of this mesh, shared by every stage that asks (a few recent meshes kept)."""
+    """The `SurfaceQueries` of this mesh, shared by every stage that asks (a few recent meshes kept).
+
+    Read-only arrays that own their data (a `Mesh`'s) are known by their identity (the cache holds
+    them, so the identity stays theirs); other arrays by a hash of their contents (0.5 ms a call on a
+    13k-vertex mesh, which a rig asks ~8 times)."""
     import hashlib
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    key = hashlib.sha1(v.tobytes() + b"|" + f.tobytes()).hexdigest()
+    frozen = lambda a: a.flags.owndata and not a.flags.writeable
+    if frozen(v) and frozen(f):
+        key = (id(v), id(f))
+    else:
+        key = hashlib.sha1(v.tobytes() + b"|" + f.tobytes()).hexdigest()
     q = _QUERIES.pop(key, None) or SurfaceQueries(v, f)
     _QUERIES[key] = q  # most recent last
     while len(_QUERIES) > 4:
@@ -591,5 +599,7 @@ def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repai
         n_components=n_comp, n_boundary_edges=n_boundary, n_nonmanifold_edges=n_nonman,
         n_unreferenced_dropped=n_unref, n_welded=n_welded, repairs=tuple(repairs), orientation=orient,
     )
+    v_norm, f = np.array(v_norm), np.array(f)  # the mesh's own, made read-only (see surface_queries)
+    v_norm.flags.writeable = f.flags.writeable = False
     return Mesh(vertices=v_norm, faces=f, input_to_vertex=in2v, scale=scale, offset=offset,
                 rotation=rotation, path=path, report=report)
