@@ -378,8 +378,8 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
     fn = np.cross(v[fc[:, 1]] - v[fc[:, 0]], v[fc[:, 2]] - v[fc[:, 0]])
     backwards = np.einsum("ij,ij->i", seg[:, 1] - seg[:, 0], np.cross(n, fn)) < 0
     seg[backwards] = seg[backwards][:, ::-1]
-    _, ends = np.unique(edges.reshape(-1, 2), axis=0, return_inverse=True)
-    ends = ends.reshape(-1, 2)
+    _, ends = np.unique(edges[..., 0] * np.int64(len(v)) + edges[..., 1], return_inverse=True)
+    ends = ends.reshape(-1, 2)  # each segment's two crossed edges, numbered
     k = int(ends.max()) + 1
     _, label = connected_components(sp.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
                                                   shape=(k, k)), directed=False)
