@@ -261,3 +261,26 @@ def test_calibration_puts_the_torso_on_the_midline(small_problem, refined):
     u = (b - a) / np.linalg.norm(b - a)
     off = out[I("spine")] - a
     assert np.linalg.norm(off - np.dot(off, u) * u) < 1e-9  # on the chord
+
+
+def test_written_out_section_jacobians_are_forward_modes(small_problem):
+    """`_section_jacobians` (the centring term's Jacobians, written out) against jax.jacfwd of
+    `_section_offset` at every joint of a real mesh, at the discrete embedding and away from it."""
+    import jax
+    import jax.numpy as jnp
+
+    p = small_problem
+    _, data = refine.build_arrays(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
+    parent = np.maximum(data.bones_parent_of, 0)
+    rng = np.random.default_rng(4)
+    for shift in (0.0, 0.01):
+        x = jnp.asarray(p.embedding.positions + shift * rng.normal(size=p.embedding.positions.shape),
+                        jnp.float32)
+        args = (x[parent], x, x[data.first_child], jnp.asarray(data.surface),
+                jnp.asarray(data.centre_radius))
+        forward = jax.vmap(jax.jacfwd(refine._section_offset, argnums=(0, 1, 2)))(*args)
+        written = jax.vmap(refine._section_jacobians)(*args)
+        for a, b in zip(forward, written):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.abs(a).max() > 1.0  # a real dependence, not a zero block
+            np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-3 * np.abs(a).max())
