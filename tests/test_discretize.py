@@ -173,3 +173,17 @@ def test_flat_mesh_is_refused():
     f = np.array([[0, 1, 2], [0, 2, 3]])
     with pytest.raises(ValueError):
         discretize(v, f)
+
+
+def test_dilation_is_scipys():
+    """`dilate` gives scipy.ndimage.binary_dilation's 6-neighbour result, at the grid's faces too."""
+    import scipy.ndimage as ndi
+
+    from diffrig.discretize import dilate
+
+    rng = np.random.default_rng(1)
+    mask = rng.uniform(size=(9, 11, 7)) < 0.05
+    mask[0, 0, 0] = mask[-1, 5, -1] = True  # seeds on the border
+    for k in (1, 2, 3):
+        np.testing.assert_array_equal(dilate(mask, k), ndi.binary_dilation(mask, iterations=k))
+    assert dilate(mask, 1).sum() > mask.sum()
