@@ -79,6 +79,8 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     Returns (grid, inside mask, unit directions from the closest surface point, (nx, ny, nz, 3)
     float32 per grid point (zero where not computed)).
     """
+    import scipy.ndimage as ndi
+
     from .mesh import surface_queries
 
     lo, hi = vertices.min(0), vertices.max(0)
@@ -95,7 +97,7 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
     # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
     # made bone heat's deformation error up to 1.7 % worse)
-    far = distance_transform(~inside) * h
+    far = ndi.distance_transform_edt(~inside) * h
     depth = -far.ravel().astype(np.float32)
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
@@ -118,18 +120,6 @@ def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
             out[tuple(hi)] |= prev[tuple(lo)]
             out[tuple(lo)] |= prev[tuple(hi)]
     return out
-
-
-def distance_transform(mask: np.ndarray) -> np.ndarray:
-    """Euclidean distance (in voxels, float32) from each True voxel to the nearest False one, through
-    the `edt` package (seung-lab's implementation of Felzenszwalb & Huttenlocher 2012, "Distance
-    transforms of sampled functions"; 1.3-2× faster here than scipy.ndimage's, the same distances
-    to float32 precision). Without any False voxel: the grid's diagonal everywhere."""
-    import edt
-
-    if mask.all():
-        return np.full(mask.shape, np.float32(np.linalg.norm(mask.shape)))
-    return edt.edt(np.asfortranarray(mask), black_border=False, parallel=1)  # F order: 15 % faster
 
 
 def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:

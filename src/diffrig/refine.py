@@ -320,13 +320,13 @@ def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertic
                  faces: np.ndarray):
     """`build`'s (RefineParams, RefineData) as numpy arrays (float32 / int32), without importing JAX,
     and with the fields on the grid's own shape (`padded` makes them a cube)."""
-    from .discretize import distance_transform
+    import scipy.ndimage as ndi
 
     g = disc.grid
     medial_mask = np.zeros(g.depth.shape, bool)
     idx = np.round((disc.medial - g.origin) / g.spacing).astype(int)
     medial_mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    medial_dist = distance_transform(~medial_mask) * g.spacing
+    medial_dist = ndi.distance_transform_edt(~medial_mask) * g.spacing
     near = surface_neighbourhoods(vertices, faces, initial)
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     plane, use_plane = sagittal_plane(vertices, faces)
