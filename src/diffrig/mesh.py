@@ -556,7 +556,9 @@ def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repai
     if not np.isfinite(v_in).all():
         bad = int((~np.isfinite(v_in)).any(axis=1).sum())
         raise MeshError(where, f"{bad} vertices have NaN or infinite coordinates")
-    extent = float(np.ptp(v_in[np.unique(f_in)], axis=0).max())
+    used = np.zeros(len(v_in), bool)
+    used[f_in.ravel()] = True
+    extent = float(np.ptp(v_in[used], axis=0).max())
     if not extent > 0:
         raise MeshError(where, "mesh is degenerate (all vertices coincide)")
 
