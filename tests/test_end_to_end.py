@@ -90,3 +90,29 @@ def test_progress_reports_each_stage(small_rig):
     stages.clear()
     diffrig.rig(small_rig.mesh, progress=stages.append, refine=False, skin=None)
     assert stages == ["load", "discretize", "embed"]
+
+
+def test_rig_runs_blas_on_one_thread_and_restores_it(small_mesh_path, monkeypatch):
+    """While rig works, numpy's and scipy's OpenBLAS run one thread (see pipeline._one_blas_thread);
+    afterwards the caller's setting is back."""
+    import scipy.linalg  # noqa: F401  (both OpenBLAS libraries loaded)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import diffrig.embed as embed_mod
+
+    blas = lambda: sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    seen = []
+    real = embed_mod.embed
+
+    def spy(*args, **kwargs):
+        seen.append(blas())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(embed_mod, "embed", spy)
+    with threadpool_limits(2, user_api="blas"):  # the caller's own setting
+        before = blas()
+        diffrig.rig(small_mesh_path, skin=None)
+        after = blas()
+    assert len(before) >= 2 and before == [2] * len(before)  # numpy's and scipy's libraries
+    assert seen == [[1] * len(before)]
+    assert after == before

@@ -7,6 +7,7 @@ OUTDIR/rig.json, weights.npz and character.glb.
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from contextlib import contextmanager
@@ -78,6 +79,24 @@ def _timed(timings: dict, stage: str, progress=None):
     timings[stage] = time.perf_counter() - t
 
 
+def _one_blas_thread(fn):
+    """Run fn with BLAS (numpy's and scipy's OpenBLAS) limited to one thread, restored afterwards.
+    The stages' BLAS calls are small (SuperLU's blocks, point-to-bone products), and OpenBLAS's
+    worker threads, which spin while they wait, took the second core from libigl's and XLA's:
+    measured 8-12 % faster rigs on this 2-core machine, with the same results."""
+
+    @functools.wraps(fn)
+    def limited(*args, **kwargs):
+        import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS, so that the limit reaches it)
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return limited
+
+
+@_one_blas_thread
 def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False,
         refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
         skin_prior="auto", progress=None, solver=None) -> Rig:
@@ -163,6 +182,7 @@ def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, gri
     return w
 
 
+@_one_blas_thread
 def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orientation: bool = False,
              prior="auto", progress=None) -> Rig:
     """Skin a GIVEN skeleton (positions in the mesh file's coordinates) without embedding one.
