@@ -119,10 +119,10 @@ def test_pair_terms_batched_over_parents_match_one_parent_at_a_time(small_proble
 
 
 def test_joint_blocks_in_chunks_match_one_parent_at_a_time(small_problem, monkeypatch):
-    """A joint's block (every parent sphere at once, here in chunks of a few parents, so that the
-    path matrices of different chunks have different lengths) gives each parent sphere the row that
-    `pair_block` gives it alone, lower bounds its minima, and the A* search's result does not depend
-    on the chunk size."""
+    """A joint's block (every parent sphere at once, here in chunks of a few parents) gives each
+    parent sphere the totals that `pair_block` gives it alone, lower bounds their minima, the
+    membership of each candidate's path, and the A* search's result does not depend on the chunk
+    size."""
     import diffrig.embed as embed_mod
     from diffrig.embed import _Problem, astar
 
@@ -131,25 +131,27 @@ def test_joint_blocks_in_chunks_match_one_parent_at_a_time(small_problem, monkey
     whole = astar(p.disc, p.skeleton)
     monkeypatch.setattr(embed_mod, "BLOCK_PATHS", 40)
     prob = _Problem(p.disc, p.skeleton, red)
-    chunked_rows = 0
+    lean = _Problem(p.disc, p.skeleton, red)  # recomputes the paths instead of keeping them
+    monkeypatch.setattr(embed_mod, "KEEP_PATH_NODES", 0)
+    assert all(lean.block(k)["nodes"] is None for k in range(1, len(red.joints)))
+    monkeypatch.setattr(embed_mod, "KEEP_PATH_NODES", 4_000_000)
+    chunked = 0
     for k in range(1, len(red.joints)):
         b = prob.block(k)
         sps = prob.cands[red.parents[k]]
-        chunked_rows += int(len(sps) > max(1, 40 // max(len(prob.cands[k]), 1)))
+        chunked += int(len(sps) > max(1, 40 // max(len(prob.cands[k]), 1)))
         assert b["total"].shape == (len(sps), len(prob.cands[k]))
         for sp in sps[:: max(1, len(sps) // 7)]:
             one = prob.pair_block(k, np.array([sp]))
             row = prob.pair_terms(k, int(sp))
             np.testing.assert_array_equal(row["total"], one["total"][0])
-            nodes = b["nodes"][b["row"][sp]]
-            np.testing.assert_array_equal(nodes[:, : one["nodes"].shape[2]], one["nodes"][0])
-            assert (nodes[:, one["nodes"].shape[2]:] == -1).all()
             assert prob.lower_bound(k, int(sp)) == one["total"][0].min()
+            assert prob.block(k)["nodes"] is not None
+            np.testing.assert_array_equal(lean.pair_terms(k, int(sp))["membership"], row["membership"])
             # membership: each candidate's path, sphere by sphere, at its position along the path
             for ci in range(len(prob.cands[k])):
                 path = one["nodes"][0, ci][one["nodes"][0, ci] >= 0]
                 np.testing.assert_array_equal(row["membership"][ci, path], np.arange(len(path)))
                 assert (row["membership"][ci] >= 0).sum() == len(set(path.tolist()))
-    assert chunked_rows >= 3  # the blocks really were computed in several chunks
-    chunked = astar(p.disc, p.skeleton)
-    assert whole[:3] == chunked[:3]
+    assert chunked >= 3  # the blocks really were computed in several chunks
+    assert whole[:3] == astar(p.disc, p.skeleton)[:3]

@@ -44,6 +44,7 @@ REJECT = np.inf
 LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
 BLOCK_PATHS = 32768  # parent-candidate paths per `pair_block` call when a joint's block is computed
+KEEP_PATH_NODES = 4_000_000  # a block keeps its paths' sphere indices up to this many (int32)
 
 
 @dataclass(frozen=True)
@@ -249,10 +250,12 @@ class _Problem:
         return {"total": total, "terms": out, "nodes": nodes.reshape(S, C, -1)}
 
     def block(self, k: int) -> dict:
-        """`pair_block` of joint k for every sphere its parent may take, computed once (in chunks of
-        at most BLOCK_PATHS parent-candidate paths): "total", "terms" and "nodes" as there, "row":
-        each sphere's row (-1 where the parent cannot take it), "lower": each row's cheapest
-        candidate, the A* lower bound of joint k under that parent sphere."""
+        """The parent-only penalty of joint k for every candidate under every sphere its parent may
+        take, computed once (`pair_block` in chunks of at most BLOCK_PATHS parent-candidate paths):
+        "total" (S, C), "row": each sphere's row (-1 where the parent cannot take it), "lower": each
+        row's cheapest candidate, the A* lower bound of joint k under that parent sphere; "nodes":
+        the paths (S, C, L), kept where they fit in KEEP_PATH_NODES entries, else None (then
+        `pair_terms` recomputes the paths of the parents A* expands)."""
         hit = self._blocks.get(k)
         if hit is not None:
             return hit
@@ -260,40 +263,37 @@ class _Problem:
         C = len(self.cands[k])
         row = np.full(self.n, -1, np.int64)
         row[sps] = np.arange(len(sps))
-        if C == 0:
-            res = {"total": np.zeros((len(sps), 0)), "terms": {}, "nodes": np.zeros((len(sps), 0, 0), np.int64),
-                   "row": row, "lower": np.full(len(sps), REJECT)}
-            self._blocks[k] = res
-            return res
-        step = max(1, BLOCK_PATHS // C)
-        parts = [self.pair_block(k, sps[i:i + step]) for i in range(0, len(sps), step)]
-        L = max(b["nodes"].shape[2] for b in parts)
-        nodes = np.concatenate([np.pad(b["nodes"], ((0, 0), (0, 0), (0, L - b["nodes"].shape[2])),
-                                       constant_values=-1) for b in parts])
-        total = np.concatenate([b["total"] for b in parts])
-        terms = {t: np.concatenate([b["terms"][t] for b in parts]) for t in parts[0]["terms"]}
-        res = {"total": total, "terms": terms, "nodes": nodes, "row": row, "lower": total.min(axis=1)}
+        total, nodes = np.zeros((len(sps), 0)), None
+        if C:
+            step = max(1, BLOCK_PATHS // C)
+            parts = [self.pair_block(k, sps[i:i + step]) for i in range(0, len(sps), step)]
+            total = np.concatenate([b["total"] for b in parts])
+            L = max(b["nodes"].shape[2] for b in parts)
+            if len(sps) * C * L <= KEEP_PATH_NODES:  # small enough to keep for `pair_terms`
+                nodes = np.concatenate([np.pad(b["nodes"], ((0, 0), (0, 0), (0, L - b["nodes"].shape[2])),
+                                               constant_values=-1).astype(np.int32) for b in parts])
+        res = {"total": total, "row": row, "nodes": nodes,
+               "lower": total.min(axis=1) if C else np.full(len(sps), REJECT)}
         self._blocks[k] = res
         return res
 
     def pair_terms(self, k: int, sp: int) -> dict:
-        """Joint k's row of `block` under parent sphere sp, with each candidate path's membership:
-        (C, n) the position of each sphere along the path from sp (-1 if not on it)."""
+        """Joint k's row of `block` under parent sphere sp ("total"), with each candidate path's
+        membership ("membership", (C, n)): the position of each sphere along the path from sp (-1 if
+        not on it)."""
         b = self.block(k)
-        i = b["row"][sp]
         mem = self._membership.get((k, sp))
         if mem is None:
-            nodes = b["nodes"][i]
+            kept = b["nodes"]
+            nodes = kept[b["row"][sp]] if kept is not None else self.paths_from(sp, self.cands[k])
             n_cand = len(self.cands[k])
-            valid = nodes >= 0
             mem = np.full((n_cand, self.n), -1, np.int32)
             rows = np.repeat(np.arange(n_cand), nodes.shape[1])
             cols = np.tile(np.arange(nodes.shape[1]), n_cand)
-            ok = valid.ravel()
+            ok = (nodes >= 0).ravel()
             mem[rows[ok], nodes.ravel()[ok]] = cols[ok]
             self._membership[(k, sp)] = mem
-        return {"total": b["total"][i], "terms": {t: v[i] for t, v in b["terms"].items()},
-                "membership": mem}
+        return {"total": b["total"][b["row"][sp]], "membership": mem}
 
     def lower_bound(self, k: int, sp):
         """A* lower bound of joint k under parent sphere sp (an int, or an array of spheres)."""
