@@ -187,3 +187,32 @@ def test_dilation_is_scipys():
     for k in (1, 2, 3):
         np.testing.assert_array_equal(dilate(mask, k), ndi.binary_dilation(mask, iterations=k))
     assert dilate(mask, 1).sum() > mask.sum()
+
+
+def test_worker_thread_changes_nothing(small_mesh_path, monkeypatch):
+    """The distance transforms run in the worker thread beside libigl's queries; done in line
+    instead, the depth field, the directions and the refinement's medial field are the same."""
+    from concurrent.futures import Future
+
+    import diffrig.discretize as D
+    from diffrig import refine
+    from diffrig.skeleton import humanoid
+
+    class InLine:
+        def submit(self, fn, *args):
+            done = Future()
+            done.set_result(fn(*args))
+            return done
+
+    m = diffrig.load_mesh(small_mesh_path)
+    threaded = D.discretize(m.vertices, m.faces)
+    sk = humanoid()
+    initial = np.repeat(threaded.centers[:1], len(sk), axis=0)  # any joints will do
+    _, data_t = refine.build_arrays(threaded, sk, initial, m.vertices, m.faces)
+    monkeypatch.setattr(D, "worker", lambda: InLine())
+    inline = D.discretize(m.vertices, m.faces)
+    _, data_i = refine.build_arrays(inline, sk, initial, m.vertices, m.faces)
+    np.testing.assert_array_equal(threaded.grid.depth, inline.grid.depth)
+    np.testing.assert_array_equal(threaded.medial, inline.medial)
+    np.testing.assert_array_equal(data_t.medial_dist, data_i.medial_dist)
+    assert (threaded.grid.depth < 0).mean() > 0.5  # the far field was really filled in

@@ -90,14 +90,16 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     inside = inside_mask(v, f, origin, h, shape)
+    # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
+    # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
+    # made bone heat's deformation error up to 1.7 % worse), in a worker thread while libigl
+    # measures the band: scipy's transform releases the GIL for much of its work (~20 ms saved)
+    far_job = worker().submit(ndi.distance_transform_edt, ~inside)
     exact = np.flatnonzero(dilate(inside, 2))
     pts = grid_points(exact, origin, h, shape)
     d2, _, closest = surface_queries(v, f).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
-    # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
-    # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
-    # made bone heat's deformation error up to 1.7 % worse)
-    far = ndi.distance_transform_edt(~inside) * h
+    far = far_job.result() * h
     depth = -far.ravel().astype(np.float32)
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
@@ -105,6 +107,20 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     dv = pts - closest
     dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
     return Grid(origin, h, depth.reshape(shape)), inside, dirs.reshape(*shape, 3)
+
+
+_WORKER = None
+
+
+def worker():
+    """The stages' worker thread, for work that releases the GIL (scipy's distance transforms
+    partly do) run beside the main thread's (`depth_grid`, `refine.build_arrays`)."""
+    global _WORKER
+    if _WORKER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="diffrig-worker")
+    return _WORKER
 
 
 def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:

@@ -322,14 +322,17 @@ def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertic
     and with the fields on the grid's own shape (`padded` makes them a cube)."""
     import scipy.ndimage as ndi
 
+    from .discretize import worker
+
     g = disc.grid
     medial_mask = np.zeros(g.depth.shape, bool)
     idx = np.round((disc.medial - g.origin) / g.spacing).astype(int)
     medial_mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    medial_dist = ndi.distance_transform_edt(~medial_mask) * g.spacing
+    medial_job = worker().submit(ndi.distance_transform_edt, ~medial_mask)  # meanwhile, the rest
     near = surface_neighbourhoods(vertices, faces, initial)
     radius = np.maximum(disc.grid.depth_at(initial), 0.01) * 1.5
     plane, use_plane = sagittal_plane(vertices, faces)
+    medial_dist = medial_job.result() * g.spacing
     data = RefineData(
         depth=_f32(g.depth), medial_dist=_f32(medial_dist), origin=_f32(g.origin), spacing=_f32(g.spacing),
         anchor=_f32(initial), surface=_f32(near), centre_radius=_f32(radius),
