@@ -492,3 +492,31 @@ def test_cli_serve_default_workdir_is_a_new_temp_folder(tmp_path):
         assert err.read_text() == ""  # loopback: no warning
     finally:
         _stop(proc)
+
+
+def test_a_running_job_is_never_reported_as_queued(tmp_path):
+    """Between a job's start and its first stage report (the rig's imports take a moment) the job
+    is at its first step, not still 'queued': the viewer records the stages of running jobs."""
+    import threading
+
+    from diffrig.server import App, Job
+
+    app = App(tmp_path)
+    release, started = threading.Event(), threading.Event()
+
+    def run(job):
+        started.set()
+        release.wait(10)
+
+    job = Job("rig", "x.obj", ["load", "discretize"], None)
+    t = threading.Thread(target=app._guarded, args=(job, run, tmp_path / "x.obj", "x.obj"))
+    t.start()
+    try:
+        assert started.wait(10)
+        state = job.to_json()
+        assert state["status"] == "running" and state["stage"] == "load" and state["step"] == 1, state
+    finally:
+        release.set()
+        t.join(10)
+        app.close()
+    assert job.to_json()["status"] == "done"

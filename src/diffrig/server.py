@@ -634,7 +634,9 @@ class App:
 
     def _guarded(self, job: Job, run, upload: Path, display: str) -> None:
         """Run a job; any failure becomes its one-line ``error`` (a failed upload's folder is removed)."""
-        self._update(job, status="running", started=time.time())
+        # a running job is at its first step until its stages report (never "queued" while running)
+        self._update(job, status="running", stage=job.steps[0] if job.steps else "running",
+                      step=1 if job.steps else 0, started=time.time())
         try:
             run(job)
         except ValueError as exc:  # MeshError, RigError, BVHError, ...: the user's file
