@@ -113,8 +113,9 @@ _WORKER = None
 
 
 def worker():
-    """The stages' worker thread, for work that releases the GIL (scipy's distance transforms
-    partly do) run beside the main thread's (`depth_grid`, `refine.build_arrays`)."""
+    """The stages' worker thread, for work that releases the GIL run beside the main thread's:
+    scipy's distance transforms (`depth_grid`, `refine.build_arrays`) and the refinement's solve
+    (`refine.start`). Its tasks never wait on each other."""
     global _WORKER
     if _WORKER is None:
         from concurrent.futures import ThreadPoolExecutor

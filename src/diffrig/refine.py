@@ -712,18 +712,15 @@ def refine(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np
     return start(disc, sk, initial, vertices, faces, params, max_steps, solver).result()
 
 
-_SOLVE_THREAD = None
-
-
 def start(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.ndarray,
           faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100,
           solver=None):
     """`refine` as a `concurrent.futures.Future` of its `Refinement`: the arrays are built in this
-    thread, the solve runs in a worker thread. Both JAX's solve and the solver process wait without
-    the GIL, so the caller can do other numpy work meanwhile (`pipeline.rig` prepares bone heat)."""
-    from concurrent.futures import ThreadPoolExecutor
+    thread, the solve runs in the stages' worker thread (`discretize.worker`). Both JAX's solve and
+    the solver process wait without the GIL, so the caller can do other numpy work meanwhile
+    (`pipeline.rig` prepares bone heat)."""
+    from .discretize import worker
 
-    global _SOLVE_THREAD
     p0, data = build_arrays(disc, sk, initial, vertices, faces)
     params = p0 if params is None else params
     y0 = _f32(initial)
@@ -736,6 +733,4 @@ def start(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
         return Refinement(positions=np.asarray(x, np.float64), energy_before=float(e0),
                           energy_after=float(e1), steps=int(steps), success=bool(ok))
 
-    if _SOLVE_THREAD is None:
-        _SOLVE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="diffrig-solve")
-    return _SOLVE_THREAD.submit(run)
+    return worker().submit(run)
