@@ -208,11 +208,14 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     without the unique rows: each distinct row's first index (rows in lexicographic order) and each
     row's group. Rows are packed into one int64 key where their ranges allow, which keeps the order
     and is 5-10× faster than unique over rows."""
-    span = a.max(0).astype(np.float64) - a.min(0).astype(np.float64) + 1 if len(a) else np.zeros(3)
-    if not len(a) or float(np.prod(span)) >= 2.0 ** 62:
+    if not len(a):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo = a.min(0)
+    span = a.max(0).astype(np.float64) - lo.astype(np.float64) + 1
+    if float(np.prod(span)) >= 2.0 ** 62:
         _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
         return first, inverse.ravel()
-    r = a - a.min(0)
+    r = a - lo
     _, first, inverse = np.unique((r[:, 0] * int(span[1]) + r[:, 1]) * int(span[2]) + r[:, 2],
                                   return_index=True, return_inverse=True)
     return first, inverse
@@ -601,7 +604,6 @@ def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repai
         n_components=n_comp, n_boundary_edges=n_boundary, n_nonmanifold_edges=n_nonman,
         n_unreferenced_dropped=n_unref, n_welded=n_welded, repairs=tuple(repairs), orientation=orient,
     )
-    v_norm, f = np.array(v_norm), np.array(f)  # the mesh's own, made read-only (see surface_queries)
-    v_norm.flags.writeable = f.flags.writeable = False
+    v_norm.flags.writeable = f.flags.writeable = False  # made here: read-only (see surface_queries)
     return Mesh(vertices=v_norm, faces=f, input_to_vertex=in2v, scale=scale, offset=offset,
                 rotation=rotation, path=path, report=report)
