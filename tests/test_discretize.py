@@ -216,3 +216,41 @@ def test_worker_thread_changes_nothing(small_mesh_path, monkeypatch):
     np.testing.assert_array_equal(threaded.medial, inline.medial)
     np.testing.assert_array_equal(data_t.medial_dist, data_i.medial_dist)
     assert (threaded.grid.depth < 0).mean() > 0.5  # the far field was really filled in
+
+
+def test_sphere_graph_is_the_brute_force_graph():
+    """The sphere graph's edges are, by brute force over all pairs: the overlapping spheres and the
+    Delaunay edges that are relaxed Gabriel pairs (at most two other centres strictly inside their
+    diametral ball), kept where the segment stays deeper than half the smaller radius; each edge
+    once, (i < j), in lexicographic order."""
+    from scipy.spatial import Delaunay
+
+    from diffrig.discretize import Grid, sphere_graph
+
+    rng = np.random.default_rng(4)
+    centers = rng.uniform(-0.3, 0.3, (120, 3))
+    radii = rng.uniform(0.01, 0.06, 120)
+    h = 0.01
+    ax = np.arange(-0.45, 0.45 + h / 2, h)
+    gx, gy, gz = np.meshgrid(ax, ax, ax, indexing="ij")
+    r = np.sqrt(gx ** 2 + gy ** 2 + gz ** 2)
+    # a ball of radius 0.4 with a slab cut out: some segments leave the shape
+    depth = np.minimum(0.4 - r, np.abs(gx) - 0.03).astype(np.float32)
+    grid = Grid(np.full(3, ax[0]), h, depth)
+    got = sphere_graph(centers, radii, grid)
+
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
+    delaunay = {(min(a, b), max(a, b)) for t in Delaunay(centers).simplices for a in t for b in t if a != b}
+    expected = []
+    for i in range(len(centers)):
+        for j in range(i + 1, len(centers)):
+            mid, half = 0.5 * (centers[i] + centers[j]), 0.5 * dist[i, j]
+            others = np.delete(np.arange(len(centers)), [i, j])
+            inside = (np.linalg.norm(centers[others] - mid, axis=1) < half * (1 - 1e-9)).sum()
+            if dist[i, j] < radii[i] + radii[j] or ((i, j) in delaunay and inside <= 2):
+                seg = centers[i] + np.linspace(0, 1, 21)[:, None] * (centers[j] - centers[i])
+                if (grid.depth_at(seg) >= 0.5 * min(radii[i], radii[j])).all():
+                    expected.append((i, j))
+    assert len(expected) > 50 and any(dist[i, j] < radii[i] + radii[j] for i, j in expected)
+    assert len(expected) < len(delaunay)  # the depth and Gabriel tests removed some
+    np.testing.assert_array_equal(got, np.array(expected))

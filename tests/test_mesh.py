@@ -449,19 +449,30 @@ def test_inside_is_the_accurate_winding_number(relative):
 
 
 def test_unique_rows_is_numpys_unique_over_rows():
-    """Packed keys give np.unique's first indices and groups, for negative and repeated rows, and
-    for ranges too wide to pack (the fallback)."""
+    """Packed keys give np.unique's first indices and groups, for negative and repeated rows, of
+    three columns and of two (edges), and for ranges too wide to pack (the fallback)."""
     from diffrig.mesh import unique_rows
 
     rng = np.random.default_rng(2)
     small = rng.integers(-5, 6, (3000, 3))
     wide = small * 10 ** 7  # spans whose product is beyond 2^62: not packable
-    for a in (small, wide, small[:1]):
+    for a in (small, wide, small[:1], small[:, 1:]):
         _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
         got_first, got_inverse = unique_rows(a)
         np.testing.assert_array_equal(got_first, first)
         np.testing.assert_array_equal(got_inverse, inverse.ravel())
     assert len(unique_rows(small)[0]) < len(small)  # there were repeats to merge
+
+
+def test_sorted_rows_is_numpys_sort_along_rows():
+    """Rows of two and three integers, with ties and negatives, sorted as np.sort(axis=1) does."""
+    from diffrig.mesh import sorted_rows
+
+    rng = np.random.default_rng(3)
+    for cols in (2, 3):
+        a = rng.integers(-4, 5, (2000, cols))
+        assert (a[:, 0] == a[:, 1]).any() and not (np.diff(a, axis=1) >= 0).all()  # ties, unsorted
+        np.testing.assert_array_equal(sorted_rows(a), np.sort(a, axis=1))
 
 
 def test_surface_queries_known_by_identity_for_a_meshs_read_only_arrays(small_mesh_path):

@@ -204,7 +204,7 @@ def _read_with_trimesh(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For an (n, 3) integer array, `np.unique(a, axis=0, return_index=True, return_inverse=True)`
+    """For an (n, k) integer array, `np.unique(a, axis=0, return_index=True, return_inverse=True)`
     without the unique rows: each distinct row's first index (rows in lexicographic order) and each
     row's group. Rows are packed into one int64 key where their ranges allow, which keeps the order
     and is 5-10× faster than unique over rows."""
@@ -216,9 +216,21 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
         return first, inverse.ravel()
     r = a - lo
-    _, first, inverse = np.unique((r[:, 0] * int(span[1]) + r[:, 1]) * int(span[2]) + r[:, 2],
-                                  return_index=True, return_inverse=True)
+    key = r[:, 0]
+    for k in range(1, a.shape[1]):
+        key = key * int(span[k]) + r[:, k]
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     return first, inverse
+
+
+def sorted_rows(a: np.ndarray) -> np.ndarray:
+    """`np.sort(a, axis=1)` for an integer array of 2 or 3 columns, through elementwise minima and
+    maxima (numpy sorts short rows one call at a time: 10× slower on a mesh's faces or edges)."""
+    c = [a[:, k] for k in range(a.shape[1])]
+    if len(c) == 2:
+        return np.stack([np.minimum(*c), np.maximum(*c)], axis=1)
+    lo, hi = np.minimum(np.minimum(c[0], c[1]), c[2]), np.maximum(np.maximum(c[0], c[1]), c[2])
+    return np.stack([lo, c[0] + c[1] + c[2] - lo - hi, hi], axis=1)
 
 
 def weld(vertices: np.ndarray, faces: np.ndarray, tol: float):
@@ -249,7 +261,7 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tol: float):
     good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
     f = f[good]
     # drop exact duplicate faces (same vertex set)
-    uniq, _ = unique_rows(np.sort(f, axis=1))
+    uniq, _ = unique_rows(sorted_rows(f))
     f = f[np.sort(uniq)]
     n_welded = int(referenced.sum() - group_ref.sum())
     return out_v, f, input_to_vertex, n_welded, int((~referenced).sum())
@@ -368,7 +380,9 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
     n = n / np.linalg.norm(n)
     s = (v - point) @ n
     side = s > 0
-    crossed = side[f].any(1) & ~side[f].all(1)
+    sf = side[f]
+    crossed = (sf[:, 0] != sf[:, 1]) | (sf[:, 0] != sf[:, 2])  # corners on both sides (9× faster
+    # than any & ~all along the rows)
     fc = f[crossed]
     if not len(fc):
         return []
@@ -417,7 +431,7 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    e = sorted_rows(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2))
     _, counts = np.unique(e[:, 0] * np.int64(n_vertices) + e[:, 1], return_counts=True)
     a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
     n_comp, _ = connected_components(a, directed=False)
@@ -489,8 +503,11 @@ def detect_orientation(vertices: np.ndarray) -> Orientation:
     mirrored = np.repeat(sample[None], 3, axis=0)  # the sample mirrored about each axis in turn
     for a in range(3):
         mirrored[a, :, a] *= -1
-    gap = cKDTree(p).query(mirrored.reshape(-1, 3), workers=-1)[0].reshape(3, -1)
-    asym = gap.mean(axis=1) / ext.max()
+    # gaps are capped at 5 % of the extent: a larger one says "not the mirror axis" as well as its
+    # exact value would, and the search for it (a sample mirrored head to foot) is the slow part
+    cap = 0.05 * ext.max()
+    gap = cKDTree(p).query(mirrored.reshape(-1, 3), distance_upper_bound=cap, workers=-1)[0]
+    asym = np.minimum(gap, cap).reshape(3, -1).mean(axis=1) / ext.max()
     lr = int(np.argmin(asym))
     others = [a for a in range(3) if a != lr]
     up = others[int(np.argmax(ext[others]))]

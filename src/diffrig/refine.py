@@ -365,7 +365,8 @@ def sagittal_plane(vertices, faces) -> tuple[float, float]:
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    c = float((v[f].mean(axis=1)[:, 0] * area).sum() / max(area.sum(), 1e-30))
+    x = v[:, 0]
+    c = float(((x[f[:, 0]] + x[f[:, 1]] + x[f[:, 2]]) / 3 * area).sum() / max(area.sum(), 1e-30))
     sample = v[:: max(1, len(v) // 4000)].copy()
     sample[:, 0] = 2 * c - sample[:, 0]
     d2, _, _ = surface_queries(v, f).squared_distance(sample)
