@@ -254,3 +254,18 @@ def test_sphere_graph_is_the_brute_force_graph():
     assert len(expected) > 50 and any(dist[i, j] < radii[i] + radii[j] for i, j in expected)
     assert len(expected) < len(delaunay)  # the depth and Gabriel tests removed some
     np.testing.assert_array_equal(got, np.array(expected))
+
+
+def test_first_points_of_labelled_regions():
+    """`first_points` gives each label's first grid point in C order (np.unique's first indices),
+    for scipy's own numbering and for the same regions numbered in another order."""
+    import scipy.ndimage as ndi
+
+    from diffrig.discretize import first_points
+
+    rng = np.random.default_rng(6)
+    labels, n = ndi.label(rng.uniform(size=(12, 10, 9)) < 0.3)
+    assert n > 20
+    for image in (labels, np.concatenate([[0], rng.permutation(n) + 1])[labels]):
+        _, first = np.unique(image.ravel(), return_index=True)
+        np.testing.assert_array_equal(first_points(image, n), first[1:])

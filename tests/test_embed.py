@@ -155,3 +155,25 @@ def test_joint_blocks_in_chunks_match_one_parent_at_a_time(small_problem, monkey
                 assert (row["membership"][ci] >= 0).sum() == len(set(path.tolist()))
     assert chunked >= 3  # the blocks really were computed in several chunks
     assert whole[:3] == astar(p.disc, p.skeleton)[:3]
+
+
+def test_points_along_paths_interpolate_arc_length(small_problem):
+    """`along_paths` puts each fraction's point at that share of the polyline's length through the
+    path's sphere centres (np.interp over the cumulative length, path by path), for paths of
+    different lengths padded with -1, and for a path of a single sphere."""
+    from diffrig.embed import _Problem
+
+    p = small_problem
+    prob = _Problem(p.disc, p.skeleton, reduce(p.skeleton))
+    c = p.disc.centers
+    rng = np.random.default_rng(5)
+    targets = rng.choice(len(c), 40, replace=False)
+    nodes = prob.paths_from(0, np.concatenate([[0], targets]))
+    fractions = np.array([0.0, 0.2, 0.5, 0.9, 1.0])
+    got = prob.along_paths(nodes, fractions)
+    assert (nodes < 0).any() and len({int((row >= 0).sum()) for row in nodes}) > 3
+    for row, pts in zip(nodes, got):
+        poly = c[row[row >= 0]]
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+        ref = np.stack([np.interp(fractions * cum[-1], cum, poly[:, k]) for k in range(3)], axis=1)
+        np.testing.assert_allclose(pts, ref, atol=1e-12)

@@ -189,13 +189,28 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     inside.ravel()[flat_near] = winding(flat_near)
     regions, n = ndi.label(~near)
     if n:
-        reps = []
-        for label, sl in enumerate(ndi.find_objects(regions), start=1):
-            local = np.unravel_index(np.argmax(regions[sl] == label), regions[sl].shape)
-            reps.append(np.ravel_multi_index(tuple(s.start + i for s, i in zip(sl, local)), shape))
-        region_in = winding(np.array(reps))
+        region_in = winding(first_points(regions, n))
         inside |= np.concatenate([[False], region_in])[regions]
     return inside
+
+
+def first_points(labels: np.ndarray, n: int) -> np.ndarray:
+    """Flat index of the first grid point (C order) of each label 1 … n of a label image.
+
+    scipy's `ndimage.label` numbers regions in the order of their first points, so the running
+    maximum of the labels steps up exactly there (one pass); images numbered otherwise are searched
+    label by label within each one's bounding box."""
+    import scipy.ndimage as ndi
+
+    flat = labels.ravel()
+    firsts = np.flatnonzero(np.diff(np.maximum.accumulate(flat), prepend=0) > 0)
+    if len(firsts) == n and (flat[firsts] == np.arange(1, n + 1)).all():
+        return firsts
+    out = []
+    for label, sl in enumerate(ndi.find_objects(labels, n), start=1):
+        local = np.unravel_index(np.argmax(labels[sl] == label), labels[sl].shape)
+        out.append(np.ravel_multi_index(tuple(s.start + i for s, i in zip(sl, local)), labels.shape))
+    return np.array(out, np.int64)
 
 
 def medial_samples(grid: Grid, inside: np.ndarray, dirs: np.ndarray, min_depth: float | None = None):

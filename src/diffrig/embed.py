@@ -164,20 +164,23 @@ class _Problem:
         c = self.d.centers
         valid = nodes >= 0
         pts = c[np.maximum(nodes, 0)]
-        seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1) * (valid[:, 1:])
+        d = np.diff(pts, axis=1)  # lengths written out: norms over a last axis of 3 are slow
+        seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]) * valid[:, 1:]
         cum = np.concatenate([np.zeros((len(nodes), 1)), np.cumsum(seg, axis=1)], axis=1)
-        total = cum[:, -1]
-        s = fractions[None, :] * total[:, None]  # (P, F)
-        # segment index: last node with cum <= s (among valid nodes)
-        last = valid.sum(1) - 1
-        j = (cum[:, None, :] <= s[:, :, None] + 1e-15).sum(-1) - 1
+        s = fractions[None, :] * cum[:, -1:]  # (P, F)
+        # segment index: last node with cum <= s (among valid nodes), counted one node at a time
+        last = np.count_nonzero(valid, axis=1) - 1
+        reached = s + 1e-15
+        j = np.full(s.shape, -1)
+        for col in cum.T:
+            j += col[:, None] <= reached
         j = np.clip(j, 0, np.maximum(last - 1, 0)[:, None])
         j1 = np.minimum(j + 1, last[:, None])
         c0 = np.take_along_axis(cum, j, axis=1)
         c1 = np.take_along_axis(cum, j1, axis=1)
         w = np.where(c1 > c0, (s - c0) / np.maximum(c1 - c0, 1e-15), 0.0)
-        p0 = np.take_along_axis(pts, j[..., None], axis=1)
-        p1 = np.take_along_axis(pts, j1[..., None], axis=1)
+        rows = np.arange(len(nodes))[:, None]
+        p0, p1 = pts[rows, j], pts[rows, j1]
         return p0 + w[..., None] * (p1 - p0)
 
     # ------------------------------------------------------------------ parent-only terms

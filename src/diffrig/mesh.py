@@ -398,8 +398,10 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
     _, ends = np.unique(edges[..., 0] * np.int64(len(v)) + edges[..., 1], return_inverse=True)
     ends = ends.reshape(-1, 2)  # each segment's two crossed edges, numbered
     k = int(ends.max()) + 1
-    _, label = connected_components(sp.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
-                                                  shape=(k, k)), directed=False)
+    by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
+    graph = sp.csr_matrix((np.ones(len(ends)), ends[by_first, 1], indptr), shape=(k, k))
+    _, label = connected_components(graph, directed=False)
     label = label[ends[:, 0]]
     u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u0 /= np.linalg.norm(u0)

@@ -95,13 +95,13 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     k = min(candidates, len(bones))
     order = np.argsort(dist, axis=1)[:, :k]
     d_k = np.take_along_axis(dist, order, 1)
-    t_k = np.take_along_axis(t, order, 1)
-    q_k = bones.start[order] + t_k[..., None] * (bones.end - bones.start)[order]  # closest points
     tied = d_k <= SHARE * d_k[:, :1]
     rows, cols_k = np.nonzero(tied)  # only the nearest (and tied) bones are tested (Pinocchio)
+    b = order[rows, cols_k]
+    closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
     share = np.zeros_like(tied)
-    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], q_k[rows, cols_k],
-                                     depth_at, tolerance, facing=facing)
+    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance,
+                                     facing=facing)
     diag: dict = {"method": "heat", "fallback_components": []}
     seen = share.any(axis=1)
     comp = ops.components
@@ -115,8 +115,9 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
 
     h_ib = np.where(share, heat / d_k**2, 0.0)  # (n, k) heat each vertex gets from each candidate
     owner = bones.owner[order]
-    rhs = np.zeros((n, n_joints))
-    np.add.at(rhs, (np.repeat(np.arange(n), k), owner.ravel()), h_ib.ravel())
+    # Σ of each vertex's heat per owning joint (bincount sums in the same order as np.add.at)
+    rhs = np.bincount((np.arange(n)[:, None] * n_joints + owner).ravel(), h_ib.ravel(),
+                      minlength=n * n_joints).reshape(n, n_joints)
     H = h_ib.sum(axis=1)
     M = ops.mass
     A = (-ops.laplacian + sp.diags(M * H)).tocsc()
