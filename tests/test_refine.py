@@ -284,3 +284,30 @@ def test_written_out_section_jacobians_are_forward_modes(small_problem):
             a, b = np.asarray(a), np.asarray(b)
             assert np.abs(a).max() > 1.0  # a real dependence, not a zero block
             np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-3 * np.abs(a).max())
+
+
+def test_levenberg_marquardt_matches_optimistix_own():
+    """`refine.levenberg_marquardt` (normal equations kept per accepted point) takes optimistix's own
+    Levenberg–Marquardt path: the same minimum on a banana (Rosenbrock residuals, from a start on the
+    far side of the valley, where the trust region rejects a trial), within float32 rounding of
+    the same steps."""
+    import jax
+    import jax.numpy as jnp
+    import lineax as lx
+    import optimistix as optx
+
+    def rosenbrock(y, args):
+        return jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0], 0.3 * (y[2] - y[0] * y[1])])
+
+    y0 = jnp.array([-1.5, 2.0, 0.5], jnp.float32)
+    own = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-7, linear_solver=lx.Normal(lx.Cholesky()))
+    def solve(solver):
+        sol = optx.least_squares(rosenbrock, solver, y0, max_steps=200, throw=False)
+        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+    ref = jax.jit(lambda: solve(own))()
+    ours = jax.jit(lambda: solve(refine.levenberg_marquardt(1e-6, 1e-7)))()
+    assert bool(ours[2])
+    np.testing.assert_allclose(np.asarray(ours[0]), [1.0, 1.0, 1.0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref[0]), atol=1e-5)
+    assert abs(int(ours[1]) - int(ref[1])) <= 2 and int(ours[1]) > 5
