@@ -269,3 +269,45 @@ def test_first_points_of_labelled_regions():
     for image in (labels, np.concatenate([[0], rng.permutation(n) + 1])[labels]):
         _, first = np.unique(image.ravel(), return_index=True)
         np.testing.assert_array_equal(first_points(image, n), first[1:])
+
+
+@pytest.mark.parametrize("shape", ["box", "lowpoly"])
+def test_band_grid_reads_as_the_finished_grid_where_discretize_reads_it(shape, small_mesh_path):
+    """`depth_band`'s first grid (−√3 h beyond the band) and the finished one differ beyond the band,
+    but read the same by trilinear interpolation in every cell with an inside corner (a box's
+    corners have such cells), read ≤ 0 in every other cell, and give the same sphere graph."""
+    from diffrig.discretize import depth_band, dilate, sphere_graph
+
+    if shape == "box":
+        b = trimesh.creation.box(BOX)
+        v, f = np.asarray(b.vertices), np.asarray(b.faces)
+    else:
+        m = diffrig.load_mesh(small_mesh_path)
+        v, f = m.vertices, m.faces
+    near, inside, _, full = depth_band(v, f)
+    full = full.result()
+    far = ~dilate(inside, 2)  # beyond the band
+    assert far.sum() > 1000 and (full.depth[far] < near.depth[far]).mean() > 0.5
+    rng = np.random.default_rng(7)
+    cells = np.argwhere(np.ones(np.array(inside.shape) - 1, bool))
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    has_inside = np.zeros(len(cells), bool)
+    for off in corners:
+        has_inside |= inside[tuple((cells + off).T)]
+    touches_far = np.zeros(len(cells), bool)
+    for off in corners:
+        touches_far |= far[tuple((cells + off).T)]
+    mixed = cells[has_inside & touches_far]
+    assert len(mixed) >= 8 or shape != "box"  # the placeholder read next to inside corners
+    for group, same in ((mixed, True), (cells[~has_inside & touches_far], False)):
+        if not len(group):
+            continue
+        pick = group[rng.choice(len(group), min(len(group), 4000), replace=False)]
+        pts = near.origin + near.spacing * (pick + rng.uniform(size=pick.shape))
+        a, b = near.depth_at(pts), full.depth_at(pts)
+        if same:
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert (a <= 0).all() and (b <= 0).all()
+    d = discretize(v, f)
+    np.testing.assert_array_equal(sphere_graph(d.centers, d.radii, near), sphere_graph(d.centers, d.radii, full))

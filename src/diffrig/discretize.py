@@ -49,9 +49,13 @@ class Discretization:
     centers (s, 3) / radii (s,): packed spheres, largest first; edges (e, 2): sphere graph;
     dist (s, s): graph shortest-path lengths; pred (s, s): predecessors for path recovery;
     extremity (s,): spheres allowed to hold leaf joints; lowest: lowest sphere height (y).
+    `discretize` hands over the grid with its far field still being finished in the worker thread
+    (a future of the whole Grid): the first read of `grid` waits for it, by then long done;
+    `spacing` (the grid's h) is known without waiting.
     """
 
-    grid: Grid
+    _grid: object  # Grid, or a Future of it
+    spacing: float
     medial: np.ndarray
     medial_depth: np.ndarray
     centers: np.ndarray
@@ -61,6 +65,12 @@ class Discretization:
     pred: np.ndarray
     extremity: np.ndarray
     root_sphere: int
+
+    @property
+    def grid(self) -> Grid:
+        if not isinstance(self._grid, Grid):
+            object.__setattr__(self, "_grid", self._grid.result())
+        return self._grid
 
     def path(self, i: int, j: int) -> list[int]:
         """Sphere indices along the shortest graph path from i to j (inclusive)."""
@@ -77,10 +87,29 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     """Depth field on a regular grid spanning the mesh box; also closest-point directions inside.
 
     Returns (grid, inside mask, unit directions from the closest surface point, (nx, ny, nz, 3)
-    float32 per grid point (zero where not computed)).
-    """
-    import scipy.ndimage as ndi
+    float32 per grid point (zero where not computed))."""
+    _, inside, dirs, full = depth_band(vertices, faces, resolution, margin)
+    return full.result(), inside, dirs
 
+
+FAR_PLACEHOLDER = -np.sqrt(3.0)  # × h: the far field's value next to an inside grid point
+
+
+def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, margin: int = 3):
+    """`depth_grid` in two parts: (a grid exact in the band, inside mask, directions, a Future of
+    the whole grid).
+
+    The depth is the exact signed distance (libigl's AABB tree) at the inside grid points and a
+    band of two 6-steps around them; beyond the band, minus the distance to the nearest inside grid
+    point (a Euclidean distance transform: the taxicab distance, 8× cheaper, was tried: it reads
+    thin parts without inside voxels, such as fingers, as farther outside, and made bone heat's
+    deformation error up to 1.7 % worse). The transform runs in the worker thread once the band is
+    measured (scipy releases the GIL for much of it; during libigl's two-threaded queries it only
+    slowed them), while the caller goes on; the first grid holds −√3 h beyond the band instead.
+    That is the transform's exact value at every point outside the band that shares a grid cell
+    with an inside point (its nearest inside point is the cell's diagonal), so trilinear reads of
+    the first grid are exact wherever a cell has an inside corner; in the other cells every corner
+    reads ≤ 0 in both grids."""
     from .mesh import surface_queries
 
     lo, hi = vertices.min(0), vertices.max(0)
@@ -90,23 +119,27 @@ def depth_grid(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     inside = inside_mask(v, f, origin, h, shape)
-    # beyond the band, the distance to the inside voxels (the taxicab distance, 8× cheaper, was
-    # tried: it reads thin parts without inside voxels, such as fingers, as farther outside, and
-    # made bone heat's deformation error up to 1.7 % worse), in a worker thread while libigl
-    # measures the band: scipy's transform releases the GIL for much of its work (~20 ms saved)
-    far_job = worker().submit(ndi.distance_transform_edt, ~inside)
     exact = np.flatnonzero(dilate(inside, 2))
     pts = grid_points(exact, origin, h, shape)
     d2, _, closest = surface_queries(v, f).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
-    far = far_job.result() * h
-    depth = -far.ravel().astype(np.float32)
+    depth = np.full(inside.size, np.float32(FAR_PLACEHOLDER * h))
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
     depth[exact] = (sign * dist).astype(np.float32)
     dirs = np.zeros((depth.size, 3), np.float32)
     dv = pts - closest
     dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
-    return Grid(origin, h, depth.reshape(shape)), inside, dirs.reshape(*shape, 3)
+    near_grid = Grid(origin, h, depth.reshape(shape))
+    return near_grid, inside, dirs.reshape(*shape, 3), worker().submit(_with_far_field, near_grid, inside, exact)
+
+
+def _with_far_field(near_grid: Grid, inside: np.ndarray, exact: np.ndarray) -> Grid:
+    """The grid with minus the distance to the nearest inside point beyond the band (in a copy)."""
+    import scipy.ndimage as ndi
+
+    depth = (-(ndi.distance_transform_edt(~inside) * near_grid.spacing)).astype(np.float32).ravel()
+    depth[exact] = near_grid.depth.ravel()[exact]
+    return Grid(near_grid.origin, near_grid.spacing, depth.reshape(inside.shape))
 
 
 _WORKER = None
@@ -310,7 +343,8 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components, shortest_path
 
-    grid, inside, dirs = depth_grid(vertices, faces, resolution)
+    # the band is exact for everything read here (see depth_band); the far field comes later
+    grid, inside, dirs, full = depth_band(vertices, faces, resolution)
     if inside.sum() < 8:
         raise ValueError("mesh encloses no volume (it is open or flat)")
     medial, mdepth = medial_samples(grid, inside, dirs)
@@ -342,6 +376,6 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
         adj[i].append(j)
         adj[j].append(i)
     extremity = np.array([all(g[i] >= g[j] for j in adj[i]) and len(adj[i]) > 0 for i in range(n)])
-    return Discretization(grid=grid, medial=medial, medial_depth=mdepth, centers=centers, radii=radii,
+    return Discretization(_grid=full, spacing=grid.spacing, medial=medial, medial_depth=mdepth, centers=centers, radii=radii,
                           edges=edges, dist=dist.astype(np.float64), pred=pred.astype(np.int64),
                           extremity=extremity, root_sphere=0)

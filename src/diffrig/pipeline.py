@@ -137,7 +137,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     positions = e.positions
     diag = {
         "mesh": m.report.as_dict() if m.report else {},
-        "discretization": {"grid_spacing": d.grid.spacing, "medial_samples": int(len(d.medial)),
+        "discretization": {"grid_spacing": d.spacing, "medial_samples": int(len(d.medial)),
                            "spheres": int(len(d.centers)), "graph_edges": int(len(d.edges)),
                            "extremities": int(d.extremity.sum())},
         "embedding": {"penalty": e.penalty, "expanded_states": e.expanded,
@@ -162,22 +162,22 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
     sk = template.with_positions(m.to_input(positions))
-    weights = _skin(m, sk, positions, skin, timings, diag, progress, grid=d.grid, prior=skin_prior,
+    weights = _skin(m, sk, positions, skin, timings, diag, progress, disc=d, prior=skin_prior,
                     operators=ops)
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
 
 
-def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, grid=None, prior="auto",
+def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, disc=None, prior="auto",
           operators=None):
     if method is None:
         return None
     from . import skin as skin_mod
 
-    with _timed(timings, "skin", progress):
-        w = skin_mod.skin(m, sk, method, positions=positions, grid=grid, prior=prior,
-                          operators=operators)
+    with _timed(timings, "skin", progress):  # (reading disc.grid may wait for its far field)
+        w = skin_mod.skin(m, sk, method, positions=positions, grid=None if disc is None else disc.grid,
+                          prior=prior, operators=operators)
     diag["skin"] = w.diagnostics
     return w
 
