@@ -311,3 +311,23 @@ def test_band_grid_reads_as_the_finished_grid_where_discretize_reads_it(shape, s
             assert (a <= 0).all() and (b <= 0).all()
     d = discretize(v, f)
     np.testing.assert_array_equal(sphere_graph(d.centers, d.radii, near), sphere_graph(d.centers, d.radii, full))
+
+
+@pytest.mark.parametrize("relative", ["meshes/lowpoly/human_male.obj", "meshes/cesium/CesiumMan.obj"])
+def test_inside_mask_is_the_winding_number_at_every_grid_point(relative):
+    """`inside_mask` (the winding number at the surface cells, one evaluation per remaining region)
+    labels every grid point as the winding number evaluated there does, on a low-poly body and on
+    CesiumMan (split at its UV seams: open where the seams are)."""
+    from diffrig.discretize import grid_points, inside_mask
+    from diffrig.mesh import surface_queries
+
+    m = diffrig.load_mesh(shared_file(relative))
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    lo, hi = v.min(0), v.max(0)
+    h = float((hi - lo).max()) / 128
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / h).astype(int) + 1 + 6)
+    origin = lo - 3 * h
+    got = inside_mask(v, f, origin, h, shape)
+    every = surface_queries(v, f).inside(grid_points(np.arange(int(np.prod(shape))), origin, h, shape))
+    assert got.sum() > 10000
+    np.testing.assert_array_equal(got.ravel(), every)

@@ -208,15 +208,21 @@ def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.
 def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     """Grid points with generalised winding number > 1/2.
 
-    The winding number is only evaluated near the surface (surface cells dilated by one); every
-    connected region of the remaining cells lies wholly inside or outside, so one evaluation per
-    region labels it (a 4-5× saving over evaluating every grid point)."""
+    The winding number is only evaluated at the surface cells (`surface_voxels`); every connected
+    region (6-neighbours) of the other grid points lies wholly inside or outside, so one evaluation
+    per region labels it (a 4-5× saving over evaluating every grid point). Why no region crosses the
+    surface: where the segment between two 6-neighbours p, q crosses it at x, a lattice sample lies
+    within h/√3 · ½ ≈ 0.29 h of x (the lattice's triangles have edges ≤ h/2), and every grid point
+    but p and q is ≥ 0.83 h from such a sample (≥ √1.25 h from the midpoint of pq, the worst x),
+    while p or q is ≤ 0.79 h from it: the sample marks p or q. (Dilating the surface cells by one,
+    as this did before, changed no grid point's label on the shared meshes and evaluated 2.3× more
+    points.)"""
     import scipy.ndimage as ndi
 
     from .mesh import surface_queries
 
     winding = lambda flat: surface_queries(v, f).inside(grid_points(flat, origin, h, shape))
-    near = dilate(surface_voxels(v, f, origin, h, shape))
+    near = surface_voxels(v, f, origin, h, shape)
     inside = np.zeros(shape, bool)
     flat_near = np.flatnonzero(near)
     inside.ravel()[flat_near] = winding(flat_near)
