@@ -240,7 +240,8 @@ def test_sphere_graph_is_the_brute_force_graph():
     got = sphere_graph(centers, radii, grid)
 
     dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
-    delaunay = {(min(a, b), max(a, b)) for t in Delaunay(centers).simplices for a in t for b in t if a != b}
+    delaunay = {(min(a, b), max(a, b))
+                for t in Delaunay(centers).simplices for a in t for b in t if a != b}
     expected = []
     for i in range(len(centers)):
         for j in range(i + 1, len(centers)):
@@ -279,8 +280,8 @@ def test_band_grid_reads_as_the_finished_grid_where_discretize_reads_it(shape, s
     from diffrig.discretize import depth_band, dilate, sphere_graph
 
     if shape == "box":
-        b = trimesh.creation.box(BOX)
-        v, f = np.asarray(b.vertices), np.asarray(b.faces)
+        box_mesh = trimesh.creation.box(BOX)
+        v, f = np.asarray(box_mesh.vertices), np.asarray(box_mesh.faces)
     else:
         m = diffrig.load_mesh(small_mesh_path)
         v, f = m.vertices, m.faces
@@ -310,7 +311,8 @@ def test_band_grid_reads_as_the_finished_grid_where_discretize_reads_it(shape, s
         else:
             assert (a <= 0).all() and (b <= 0).all()
     d = discretize(v, f)
-    np.testing.assert_array_equal(sphere_graph(d.centers, d.radii, near), sphere_graph(d.centers, d.radii, full))
+    np.testing.assert_array_equal(sphere_graph(d.centers, d.radii, near),
+                                  sphere_graph(d.centers, d.radii, full))
 
 
 @pytest.mark.parametrize("relative", ["meshes/lowpoly/human_male.obj", "meshes/cesium/CesiumMan.obj"])

@@ -301,6 +301,7 @@ def test_levenberg_marquardt_matches_optimistix_own():
 
     y0 = jnp.array([-1.5, 2.0, 0.5], jnp.float32)
     own = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-7, linear_solver=lx.Normal(lx.Cholesky()))
+
     def solve(solver):
         sol = optx.least_squares(rosenbrock, solver, y0, max_steps=200, throw=False)
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful

@@ -130,7 +130,8 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     dv = pts - closest
     dirs[exact] = dv / np.maximum(np.linalg.norm(dv, axis=1, keepdims=True), 1e-12)
     near_grid = Grid(origin, h, depth.reshape(shape))
-    return near_grid, inside, dirs.reshape(*shape, 3), worker().submit(_with_far_field, near_grid, inside, exact)
+    full = worker().submit(_with_far_field, near_grid, inside, exact)
+    return near_grid, inside, dirs.reshape(*shape, 3), full
 
 
 def _with_far_field(near_grid: Grid, inside: np.ndarray, exact: np.ndarray) -> Grid:
@@ -212,9 +213,9 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     region (6-neighbours) of the other grid points lies wholly inside or outside, so one evaluation
     per region labels it (a 4-5× saving over evaluating every grid point). Why no region crosses the
     surface: where the segment between two 6-neighbours p, q crosses it at x, a lattice sample lies
-    within h/√3 · ½ ≈ 0.29 h of x (the lattice's triangles have edges ≤ h/2), and every grid point
-    but p and q is ≥ 0.83 h from such a sample (≥ √1.25 h from the midpoint of pq, the worst x),
-    while p or q is ≤ 0.79 h from it: the sample marks p or q. (Dilating the surface cells by one,
+    within ½ h / √3 ≈ 0.29 h of x (the lattice's triangles have edges ≤ h / 2), and that sample is
+    nearer to p or q than to any other grid point (at worst, x at the midpoint of pq: ≤ 0.79 h
+    against ≥ √1.25 h − 0.29 h ≈ 0.83 h), so it marks p or q. (Dilating the surface cells by one,
     as this did before, changed no grid point's label on the shared meshes and evaluated 2.3× more
     points.)"""
     import scipy.ndimage as ndi
@@ -382,6 +383,6 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
         adj[i].append(j)
         adj[j].append(i)
     extremity = np.array([all(g[i] >= g[j] for j in adj[i]) and len(adj[i]) > 0 for i in range(n)])
-    return Discretization(_grid=full, spacing=grid.spacing, medial=medial, medial_depth=mdepth, centers=centers, radii=radii,
-                          edges=edges, dist=dist.astype(np.float64), pred=pred.astype(np.int64),
-                          extremity=extremity, root_sphere=0)
+    return Discretization(_grid=full, spacing=grid.spacing, medial=medial, medial_depth=mdepth,
+                          centers=centers, radii=radii, edges=edges, dist=dist.astype(np.float64),
+                          pred=pred.astype(np.int64), extremity=extremity, root_sphere=0)

@@ -165,7 +165,8 @@ class _Problem:
         valid = nodes >= 0
         pts = c[np.maximum(nodes, 0)]
         d = np.diff(pts, axis=1)  # lengths written out: norms over a last axis of 3 are slow
-        seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]) * valid[:, 1:]
+        seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+        seg = seg * valid[:, 1:]
         cum = np.concatenate([np.zeros((len(nodes), 1)), np.cumsum(seg, axis=1)], axis=1)
         s = fractions[None, :] * cum[:, -1:]  # (P, F)
         # segment index: last node with cum <= s (among valid nodes), counted one node at a time

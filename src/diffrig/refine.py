@@ -277,6 +277,7 @@ def padded(data: RefineData) -> RefineData:
     side = max(FIELD_SIDE, *data.depth.shape)
     if data.depth.shape == (side,) * 3:
         return data
+
     def cube(field, fill):  # np.full and one copy: 2× faster than np.pad
         out = np.full((side,) * 3, fill, field.dtype)
         out[tuple(slice(0, n) for n in field.shape)] = field
@@ -451,7 +452,8 @@ def levenberg_marquardt(rtol: float, atol: float):
     trials the trust region rejects, a third of them here. This descent keeps JᵀJ and Jᵀr from the
     accepted point and solves (JᵀJ + λI) δ = Jᵀr by Cholesky for each trial (the same normal
     equations that `lineax.Normal(lineax.Cholesky())` would form): 30-40 % faster solves, the same
-    minima to float32 rounding. The ~63×63 Cholesky replaces the default QR of the ~900×63 stack."""
+    minima to float32 rounding. The ~63×63 Cholesky replaces the default QR of the ~900×63 stack.
+    For unknowns y in one array (any shape) and a residual array."""
     global _LM
     if _LM is None:
         from typing import Callable
