@@ -333,7 +333,7 @@ def sphere_graph(centers: np.ndarray, radii: np.ndarray, grid: Grid, n_samples: 
             found.append(e[nearest[:, 2] >= half * (1 - 1e-9)])
         except Exception:  # degenerate (flat) point sets have no 3D Delaunay
             pass
-    pairs = sorted_rows(np.concatenate(found).astype(int))
+    pairs = np.concatenate(found).astype(int)  # each (i < j): query_pairs' and sorted rows
     if not len(pairs):
         return np.zeros((0, 2), int)
     e = pairs[unique_rows(pairs)[0]]  # distinct, in lexicographic order
