@@ -119,6 +119,27 @@ def test_obj_reader_statements(tmp_path):
     assert read_obj(str(path)) is None
 
 
+def test_obj_keywords_followed_by_tabs(tmp_path):
+    """`v\t` and `f\t` are legal OBJ (a keyword ends at any whitespace): read as with spaces, and
+    such a file loads as a mesh (trimesh alone skips those lines and finds no vertices)."""
+    from diffrig.mesh import read_obj
+
+    from pathlib import Path
+
+    text = (Path(diffrig.__file__).parent / "data" / "default.obj").read_text()  # the demo's body
+    lines = [ln.replace("v ", "v\t", 1) if ln.startswith("v ") else
+             ln.replace("f ", "f\t", 1) if ln.startswith("f ") else ln for ln in text.splitlines()]
+    a, b = tmp_path / "spaces.obj", tmp_path / "tabs.obj"
+    a.write_text(text)
+    b.write_text("\n".join(lines) + "\n")
+    va, fa = read_obj(str(a))
+    vb, fb = read_obj(str(b))
+    assert len(fb) > 0 and "v\t" in b.read_text()
+    np.testing.assert_array_equal(va, vb)
+    np.testing.assert_array_equal(fa, fb)
+    assert load_mesh(b).report.n_input_vertices == len(va)
+
+
 def test_ply_encodings_really_differ(converted):
     """Guard for the test above: the ascii and binary PLY copies are what their names say."""
     assert b"format ascii" in converted["ply-ascii"].read_bytes()[:200]

@@ -82,6 +82,24 @@ def test_a_dead_child_falls_back_to_solving_here(small_problem, aot_env):
     solver.close()
 
 
+def test_a_hung_child_is_given_up_after_the_timeout(small_problem, aot_env):
+    """A child that never answers (stuck, say) is killed after `timeout`, and the refinement is
+    solved in-process as with a dead one."""
+    p = small_problem
+    args = (p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
+    solver = prewarm.SolverProcess(timeout=0.5)
+    solver.close()
+    stuck = "import sys, threading, time; threading.Thread(target=sys.stdin.buffer.read, daemon=True).start(); time.sleep(20)"
+    hung = subprocess.Popen([sys.executable, "-c", stuck], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    solver._proc = hung  # takes the request, answers nothing, and exits only 20 s later
+    answers = []
+    t = time.perf_counter()
+    out = refine.refine(*args, solver=lambda *a: answers.append(solver(*a)) or answers[-1])
+    assert answers == [None] and hung.returncode is not None and solver._proc is None
+    assert time.perf_counter() - t < 10  # not the 20 s until the child's end
+    np.testing.assert_allclose(out.positions, refine.refine(*args).positions, atol=1e-6)
+
+
 def test_close_does_not_wait_for_a_child_still_importing(aot_env):
     solver = prewarm.solver_process()
     child = solver._proc

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -101,6 +102,22 @@ def test_auto_picks_a_shipped_prior_only_where_it_names_every_joint():
     assert resolve("none", cmu.names)[0] is None
     renamed = tuple(n.lower() for n in cmu.names)  # names match case-blind
     assert resolve("mh_base", renamed)[0].name == "mh_base"
+
+
+def test_auto_reads_a_shipped_prior_once_and_again_when_it_changes(tmp_path, monkeypatch):
+    from diffrig.skin import prior as P
+
+    shutil.copy(P.PRIORS_DIR / "mh_base.json", tmp_path / "mh_base.json")
+    monkeypatch.setattr(P, "PRIORS_DIR", tmp_path)
+    monkeypatch.setattr(P, "_SHIPPED", {})
+    names = tuple(load_prior(tmp_path / "mh_base.json").biases)
+    first = resolve("auto", names)[0]
+    assert resolve("auto", names)[0] is first  # not read again
+    d = json.loads((tmp_path / "mh_base.json").read_text())
+    d["sharpness"] = 2.5
+    (tmp_path / "mh_base.json").write_text(json.dumps(d))
+    again = resolve("auto", names)[0]
+    assert again is not first and again.sharpness == 2.5
 
 
 @pytest.mark.parametrize("content, problem", [("{", "not a JSON"), ('{"format": "x"}', "not a skin prior"),

@@ -118,7 +118,8 @@ def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
     or None where the file holds anything this reader leaves to trimesh (not UTF-8, indented or
     continued lines, free-form geometry, unparsable numbers). Faces are triangulated as trimesh does
     (the triangles, then each quad's 0-1-2 halves, then its 2-3-0 halves, then fans of larger
-    polygons), so the two give the same mesh; other statements (vt, vn, groups, materials) are
+    polygons), so the two give the same mesh (trimesh skips `v` and `f` followed by a tab, which this
+    reader reads, as OBJ allows); other statements (vt, vn, groups, materials) are
     ignored. Reading an OBJ this way spares the command line trimesh's import, 0.1-0.15 s."""
     import re
 
@@ -131,9 +132,9 @@ def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
     verts, faces, before = [], [], []
     for line in text.splitlines():
         head = line[:2]
-        if head == "v ":
+        if head in ("v ", "v\t"):  # a statement's keyword ends at a space or a tab
             verts.append(line[2:])
-        elif head == "f ":
+        elif head in ("f ", "f\t"):
             faces.append(line[2:])
             before.append(len(verts))
         elif line[:1] in (" ", "\t") or line.endswith("\\") or head in ("cs", "cu", "su"):

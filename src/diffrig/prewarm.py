@@ -21,16 +21,20 @@ import subprocess
 import sys
 
 ENV = "DIFFRIG_SOLVER_PROCESS"  # set to 0 to refine in the CLI's own process
+TIMEOUT_S = 120.0  # a child that has not answered a solve by then is killed, and the parent solves
 
 
 class SolverProcess:
     """A child process that imports JAX at once and, once told the skeleton template (`prepare`),
     loads the refinement's compiled solve for it; call it as `refine.refine`'s `solver`.
     meanwhile: modules to import while the child solves (what the stages after the refinement
-    need). Use as a context manager: leaving it ends the child."""
+    need); timeout: seconds to wait for a solve's answer (its compilation included, where no cached
+    export serves) before the child is given up. Use as a context manager: leaving it ends the
+    child."""
 
-    def __init__(self, meanwhile=()):
+    def __init__(self, meanwhile=(), timeout: float = TIMEOUT_S):
         self.meanwhile = tuple(meanwhile)
+        self.timeout = float(timeout)
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the folder holding diffrig/
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
         self._proc = None
@@ -67,11 +71,24 @@ class SolverProcess:
             self._send(("solve", tuple(params), tuple(data), y0, max_steps))
             for name in self.meanwhile:
                 importlib.import_module(name)
+            if not self._answers_within(self.timeout):
+                self.close()
+                return None
             status, out = pickle.load(self._proc.stdout)
         except (OSError, EOFError, pickle.UnpicklingError, ValueError):
             self.close()
             return None
         return out if status == "ok" else None
+
+    def _answers_within(self, seconds: float) -> bool:
+        """Whether the child's answer starts arriving (or its pipe closes) within `seconds`."""
+        import select
+
+        try:
+            ready, _, _ = select.select([self._proc.stdout], [], [], max(seconds, 0.0))
+        except (OSError, ValueError):  # a pipe select cannot wait on (not POSIX): wait as before
+            return True
+        return bool(ready)
 
     def close(self) -> None:
         """End the child now (it may still be importing: it is killed, not waited for)."""

@@ -111,6 +111,20 @@ def load_prior(path_or_name) -> SkinPrior:
     return SkinPrior(str(d.get("name", Path(p).stem)), sharpness, biases, dict(d.get("source", {})))
 
 
+_SHIPPED: dict = {}  # name → (file's mtime_ns and size, its prior): 'auto' reads each file once
+
+
+def _shipped_prior(name: str) -> SkinPrior:
+    """A shipped prior, read again only when its file changed."""
+    path = PRIORS_DIR / f"{name}.json"
+    st = path.stat()
+    stamp = (st.st_mtime_ns, st.st_size)
+    hit = _SHIPPED.get(name)
+    if hit is None or hit[0] != stamp:
+        hit = _SHIPPED[name] = (stamp, load_prior(os.fspath(path)))
+    return hit[1]
+
+
 def shipped() -> list[str]:
     """Names of the priors that come with diffrig."""
     return sorted(p.stem for p in PRIORS_DIR.glob("*.json"))
@@ -125,7 +139,7 @@ def resolve(prior, names) -> tuple[SkinPrior | None, str]:
         return None, "no prior asked for"
     if prior == "auto":
         for name in shipped():
-            cand = load_prior(name)
+            cand = _shipped_prior(name)
             if not cand.missing(names):
                 return cand, f"shipped prior '{name}' names every joint"
         return None, "no shipped prior names every joint of this skeleton"
