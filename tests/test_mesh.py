@@ -122,9 +122,9 @@ def test_obj_reader_statements(tmp_path):
 def test_obj_keywords_followed_by_tabs(tmp_path):
     """`v\t` and `f\t` are legal OBJ (a keyword ends at any whitespace): read as with spaces, and
     such a file loads as a mesh (trimesh alone skips those lines and finds no vertices)."""
-    from diffrig.mesh import read_obj
-
     from pathlib import Path
+
+    from diffrig.mesh import read_obj
 
     text = (Path(diffrig.__file__).parent / "data" / "default.obj").read_text()  # the demo's body
     lines = [ln.replace("v ", "v\t", 1) if ln.startswith("v ") else

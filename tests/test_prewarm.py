@@ -89,7 +89,8 @@ def test_a_hung_child_is_given_up_after_the_timeout(small_problem, aot_env):
     args = (p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
     solver = prewarm.SolverProcess(timeout=0.5)
     solver.close()
-    stuck = "import sys, threading, time; threading.Thread(target=sys.stdin.buffer.read, daemon=True).start(); time.sleep(20)"
+    stuck = ("import sys, threading, time; "
+             "threading.Thread(target=sys.stdin.buffer.read, daemon=True).start(); time.sleep(20)")
     hung = subprocess.Popen([sys.executable, "-c", stuck], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     solver._proc = hung  # takes the request, answers nothing, and exits only 20 s later
     answers = []
