@@ -15,7 +15,8 @@ joint, seed 0; deformation error in % of the height against the artist's weights
    vertex normal and the direction from the bone), Blender's weight ramp (weights < 0.025 dropped,
    0.025-0.05 ramped to 0-0.05, before normalising), Meyer et al.'s mixed Voronoi areas as the mass,
    other heat constants, one segment per joint (a joint with several children keeps the segment best
-   aligned with its own bone);
+   aligned with its own bone), heat smoothed over the surface ((M − t·m̄·L) W' = M W, m̄ the mean
+   mass; what a painter's smoothing brush does) and sharpened (W^p, renormalised);
 3. an oracle: bone heat with the artist's own weights put in on the vertices whose largest true weight
    is on a torso joint (or the head and neck), to bound what any rule for those regions could gain.
 
@@ -141,10 +142,12 @@ def quality(v, f, W, T, L, mass) -> dict:
 
 def analyse(name: str, poses: int = 20) -> dict:
     import bench_skin as B
+    from scipy.sparse.linalg import splu
 
     from diffrig import skin as S
     from diffrig.skin import metrics as MT, visibility_field
     from diffrig.skin.bones import skin_bones
+    from diffrig.skin.heat import heat_operators, normalise
     from diffrig.skin.laplacian import cotangent_laplacian, mass_matrix
 
     m, sk, G, vin = B.ground_truth(name)
@@ -171,6 +174,12 @@ def analyse(name: str, poses: int = 20) -> dict:
         out["variants"][label] = error(heat_variant(v, f, bones, len(sk), depth_at, tol, **kw))
     one = one_segment_per_joint(bones, np.asarray(sk.parents), p)
     out["variants"]["one segment per joint"] = error(heat_variant(v, f, one, len(sk), depth_at, tol))
+    ops = heat_operators(v, f)
+    for t in (0.3, 3.0):
+        smooth = splu((sp.diags(ops.mass) - t * ops.mass.mean() * ops.laplacian).tocsc())
+        out["variants"][f"smoothed, t = {t:g}"] = error(normalise(smooth.solve(ops.mass[:, None] * heat)))
+    for power in (1.2, 1.5):
+        out["variants"][f"sharpened, p = {power:g}"] = error(normalise(heat.astype(np.float64) ** power))
 
     idx = np.asarray(m.input_to_vertex)  # the artist's weights on the welded vertices (copies agree)
     first = np.full(len(v), -1)
