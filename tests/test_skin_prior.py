@@ -111,13 +111,16 @@ def test_auto_reads_a_shipped_prior_once_and_again_when_it_changes(tmp_path, mon
     monkeypatch.setattr(P, "PRIORS_DIR", tmp_path)
     monkeypatch.setattr(P, "_SHIPPED", {})
     names = tuple(load_prior(tmp_path / "mh_base.json").biases)
+    reads = []
+    monkeypatch.setattr(P, "load_prior", lambda p: reads.append(p) or load_prior(p))
     first = resolve("auto", names)[0]
-    assert resolve("auto", names)[0] is first  # not read again
+    first.biases[names[0]] = 99.0  # a caller's edit stays its own
+    second = resolve("auto", names)[0]
+    assert len(reads) == 1 and second.biases[names[0]] != 99.0
     d = json.loads((tmp_path / "mh_base.json").read_text())
     d["sharpness"] = 2.5
     (tmp_path / "mh_base.json").write_text(json.dumps(d))
-    again = resolve("auto", names)[0]
-    assert again is not first and again.sharpness == 2.5
+    assert resolve("auto", names)[0].sharpness == 2.5 and len(reads) == 2
 
 
 @pytest.mark.parametrize("content, problem", [("{", "not a JSON"), ('{"format": "x"}', "not a skin prior"),

@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -115,14 +115,14 @@ _SHIPPED: dict = {}  # name → (file's mtime_ns and size, its prior): 'auto' re
 
 
 def _shipped_prior(name: str) -> SkinPrior:
-    """A shipped prior, read again only when its file changed."""
+    """A shipped prior, read again only when its file changed (each caller gets its own dicts)."""
     path = PRIORS_DIR / f"{name}.json"
     st = path.stat()
     stamp = (st.st_mtime_ns, st.st_size)
     hit = _SHIPPED.get(name)
     if hit is None or hit[0] != stamp:
         hit = _SHIPPED[name] = (stamp, load_prior(os.fspath(path)))
-    return hit[1]
+    return replace(hit[1], biases=dict(hit[1].biases), source=dict(hit[1].source))
 
 
 def shipped() -> list[str]:
