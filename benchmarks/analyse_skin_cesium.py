@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Why CesiumMan's fitted weights stay at bone heat's error: the measurements behind the README.
 
-    python benchmarks/analyse_skin_cesium.py [--out benchmarks/results]
+    python benchmarks/analyse_skin_cesium.py [--out benchmarks/results] [--meshes NAME ...]
 
 On CesiumMan's ground-truth skeleton (as `bench_skin.py` skins it; 20 random poses up to 40° per
 joint, seed 0; deformation error in % of the height against the artist's weights):
@@ -13,7 +13,7 @@ joint, seed 0; deformation error in % of the height against the artist's weights
    of them would move away from the artist wherever the artist's value is the higher one;
 2. variants of bone heat: Blender's distance (scaled by 2 / (1.001 + cos) of the angle between the
    vertex normal and the direction from the bone), Blender's weight ramp (weights < 0.025 dropped,
-   0.025-0.05 ramped to 0-0.05, before normalising), Meyer et al.'s mixed Voronoi areas as the mass,
+   0.025-0.05 ramped to 0-0.05, renormalised), Meyer et al.'s mixed Voronoi areas as the mass,
    other heat constants, one segment per joint (a joint with several children keeps the segment best
    aligned with its own bone), heat smoothed over the surface ((M − t·m̄·L) W' = M W, m̄ the mean
    mass; what a painter's smoothing brush does) and sharpened (W^p, renormalised);
@@ -58,9 +58,11 @@ def mixed_areas(v, f) -> np.ndarray:
     return out
 
 
-def heat_variant(v, f, bones, n_joints, depth_at, tol, *, c=3.0, blender_distance=False,
-                 blender_ramp=False, mixed=False, k=8) -> np.ndarray:
-    """Bone heat as `diffrig.skin.heat.bone_heat` computes it, with the variants of the docstring."""
+def heat_blender_distance(v, f, bones, n_joints, depth_at, tol, *, scaled: bool = True, k: int = 8):
+    """`diffrig.skin.heat.bone_heat` (c = 3) with Blender's distance: each vertex's distance to a bone
+    divided by ½ (1.001 + cos), cos between its normal and the direction from the bone's closest
+    point, for choosing its nearest bones and for their heat. The one variant that needs the inside
+    of bone heat; scaled=False is diffrig's own (checked against it)."""
     from diffrig.skin.bones import point_segment_distance
     from diffrig.skin.heat import SHARE, factorise, heat_operators, normalise, visibility
 
@@ -68,7 +70,7 @@ def heat_variant(v, f, bones, n_joints, depth_at, tol, *, c=3.0, blender_distanc
     ops = heat_operators(v, f)
     dist, t = point_segment_distance(v, bones.start, bones.end)
     dist = np.maximum(dist, 1e-5 * float(np.ptp(v, axis=0).max()))
-    if blender_distance:
+    if scaled:
         closest = bones.start[None] + t[..., None] * (bones.end - bones.start)[None]
         away = v[:, None] - closest
         away /= np.maximum(np.linalg.norm(away, axis=-1, keepdims=True), 1e-30)
@@ -81,17 +83,22 @@ def heat_variant(v, f, bones, n_joints, depth_at, tol, *, c=3.0, blender_distanc
     closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
     seen = np.zeros_like(tied)
     seen[rows, cols] = visibility(v[rows], ops.normals[rows], closest, depth_at, tol)
-    h = np.where(seen, c / d_k ** 2, 0.0)
+    h = np.where(seen, 3.0 / d_k ** 2, 0.0)
     rhs = np.zeros((n, n_joints))
     np.add.at(rhs, (np.repeat(np.arange(n), order.shape[1]), bones.owner[order].ravel()), h.ravel())
-    M = mixed_areas(v, f) if mixed else ops.mass
-    A = (-ops.laplacian + sp.diags(M * h.sum(1))).tocsc()
+    A = (-ops.laplacian + sp.diags(ops.mass * h.sum(1))).tocsc()
     used = np.flatnonzero(rhs.any(0))
     w = np.zeros((n, n_joints))
-    w[:, used] = factorise(A).solve(np.ascontiguousarray(M[:, None] * rhs[:, used]))
-    if blender_ramp:
-        w = np.where(w < 0.025, 0.0, np.where(w < 0.05, (w - 0.025) / 0.025 * 0.05, w))
+    w[:, used] = factorise(A).solve(np.ascontiguousarray(ops.mass[:, None] * rhs[:, used]))
     return normalise(w)
+
+
+def blender_ramp(w) -> np.ndarray:
+    """Blender's weight limit: weights < 0.025 dropped, 0.025-0.05 ramped to 0-0.05 (renormalised)."""
+    from diffrig.skin.heat import normalise
+
+    w = np.asarray(w, np.float64)
+    return normalise(np.where(w < 0.025, 0.0, np.where(w < 0.05, (w - 0.025) / 0.025 * 0.05, w)))
 
 
 def one_segment_per_joint(bones, parents, positions):
@@ -114,13 +121,11 @@ def one_segment_per_joint(bones, parents, positions):
 
 def quality(v, f, W, T, L, mass) -> dict:
     """The deformation-quality measures of the docstring for weights W (welded vertices)."""
+    import bench_skin as B
+
     from diffrig.skin import metrics as MT
 
     x = MT.linear_blend(v, W, T)
-    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
-    r2 = ((v[e[:, 0]] - v[e[:, 1]]) ** 2).sum(1)
-    e, r2 = e[r2 > 1e-14], r2[r2 > 1e-14]
-    d = x[:, e[:, 0]] - x[:, e[:, 1]]
 
     def areas(y):
         return 0.5 * np.linalg.norm(np.cross(y[..., f[:, 1], :] - y[..., f[:, 0], :],
@@ -134,7 +139,7 @@ def quality(v, f, W, T, L, mass) -> dict:
     ok = a0 > 1e-20
     lap0 = np.linalg.norm(L @ v, axis=1)
     lapk = np.stack([np.linalg.norm(L @ xk, axis=1) for xk in x])
-    return {"edge_stretch": float(np.mean(((d * d).sum(-1) / r2 - 1.0) ** 2)),
+    return {"edge_stretch": B.stretch(v, f, W, T),
             "area_change": float(np.mean((areas(x)[:, ok] / a0[ok] - 1.0) ** 2)),
             "volume_change": float(np.mean(np.abs(volume(x) / volume(v) - 1.0))),
             "laplacian_change": float((np.abs(lapk - lap0) * mass).sum(1).mean() / (lap0 * mass).sum())}
@@ -147,8 +152,7 @@ def analyse(name: str, poses: int = 20) -> dict:
     from diffrig import skin as S
     from diffrig.skin import metrics as MT, visibility_field
     from diffrig.skin.bones import skin_bones
-    from diffrig.skin.heat import heat_operators, normalise
-    from diffrig.skin.laplacian import cotangent_laplacian, mass_matrix
+    from diffrig.skin.heat import HeatOperators, heat_operators, normalise
 
     m, sk, G, vin = B.ground_truth(name)
     height = float(np.ptp(vin[:, 1]))
@@ -163,18 +167,22 @@ def analyse(name: str, poses: int = 20) -> dict:
         W_input = S.Weights(W_welded, sk.names, "x").for_input(m) if W_input is None else W_input
         return float(np.linalg.norm(MT.linear_blend(vin, W_input, T) - truth, axis=-1).mean() / height * 100)
 
-    heat = heat_variant(v, f, bones, len(sk), depth_at, tol)
-    reference = S.skin(m, sk, "heat").matrix  # the variants' base is diffrig's own bone heat
-    assert np.abs(heat - reference).max() < 1e-5, "heat_variant no longer matches diffrig's bone heat"
-    out: dict = {"vertices": int(len(vin)), "poses": poses, "heat_error_pct": error(heat), "variants": {}}
-    variants = {"Blender's normal-scaled distance": {"blender_distance": True},
-                "Blender's weight ramp": {"blender_ramp": True},
-                "mixed Voronoi areas": {"mixed": True}, "c = 1": {"c": 1.0}, "c = 6": {"c": 6.0}}
-    for label, kw in variants.items():
-        out["variants"][label] = error(heat_variant(v, f, bones, len(sk), depth_at, tol, **kw))
-    one = one_segment_per_joint(bones, np.asarray(sk.parents), p)
-    out["variants"]["one segment per joint"] = error(heat_variant(v, f, one, len(sk), depth_at, tol))
     ops = heat_operators(v, f)
+    n = len(sk)
+
+    def heat_with(bones_=bones, c=3.0, operators=ops):
+        return S.bone_heat(v, f, bones_, n, depth_at, tol, heat=c, operators=operators)[0]
+
+    heat = heat_with()
+    unscaled = heat_blender_distance(v, f, bones, n, depth_at, tol, scaled=False)
+    assert np.abs(unscaled - heat).max() < 1e-5, "heat_blender_distance no longer matches diffrig's bone heat"
+    mixed = HeatOperators(ops.laplacian, mixed_areas(v, f), ops.normals, ops.components)
+    out: dict = {"vertices": int(len(vin)), "poses": poses, "heat_error_pct": error(heat), "variants": {
+        "Blender's normal-scaled distance": error(heat_blender_distance(v, f, bones, n, depth_at, tol)),
+        "Blender's weight ramp": error(blender_ramp(heat)),
+        "mixed Voronoi areas": error(heat_with(operators=mixed)),
+        "c = 1": error(heat_with(c=1.0)), "c = 6": error(heat_with(c=6.0)),
+        "one segment per joint": error(heat_with(one_segment_per_joint(bones, np.asarray(sk.parents), p)))}}
     for t in (0.3, 3.0):
         smooth = splu((sp.diags(ops.mass) - t * ops.mass.mean() * ops.laplacian).tocsc())
         out["variants"][f"smoothed, t = {t:g}"] = error(normalise(smooth.solve(ops.mass[:, None] * heat)))
@@ -184,10 +192,9 @@ def analyse(name: str, poses: int = 20) -> dict:
     idx = np.asarray(m.input_to_vertex)  # the artist's weights on the welded vertices (copies agree)
     first = np.full(len(v), -1)
     first[idx[::-1]] = np.arange(len(idx))[::-1]
-    L, mass = cotangent_laplacian(v, f), mass_matrix(v, f).diagonal()
     Tw = MT.random_poses(sk.parents, p, poses, 40.0, seed=0)
-    out["quality"] = {"artist": quality(v, f, G[first], Tw, L, mass),
-                      "bone heat": quality(v, f, heat.astype(np.float64), Tw, L, mass)}
+    out["quality"] = {"artist": quality(v, f, G[first], Tw, ops.laplacian, ops.mass),
+                      "bone heat": quality(v, f, heat.astype(np.float64), Tw, ops.laplacian, ops.mass)}
 
     if all(n in sk.names for n in TORSO + HEAD):
         dom = G.argmax(1)
