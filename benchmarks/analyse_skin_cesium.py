@@ -58,16 +58,16 @@ def mixed_areas(v, f) -> np.ndarray:
     return out
 
 
-def heat_blender_distance(v, f, bones, n_joints, depth_at, tol, *, scaled: bool = True, k: int = 8):
+def heat_blender_distance(v, f, bones, n_joints, depth_at, tol, ops, *, scaled: bool = True, k: int = 8):
     """`diffrig.skin.heat.bone_heat` (c = 3) with Blender's distance: each vertex's distance to a bone
     divided by ½ (1.001 + cos), cos between its normal and the direction from the bone's closest
     point, for choosing its nearest bones and for their heat. The one variant that needs the inside
-    of bone heat; scaled=False is diffrig's own (checked against it)."""
+    of bone heat; scaled=False is diffrig's own (checked against it). ops: the mesh's
+    `heat.heat_operators`."""
     from diffrig.skin.bones import point_segment_distance
-    from diffrig.skin.heat import SHARE, factorise, heat_operators, normalise, visibility
+    from diffrig.skin.heat import SHARE, factorise, normalise, visibility
 
     n = len(v)
-    ops = heat_operators(v, f)
     dist, t = point_segment_distance(v, bones.start, bones.end)
     dist = np.maximum(dist, 1e-5 * float(np.ptp(v, axis=0).max()))
     if scaled:
@@ -168,17 +168,17 @@ def analyse(name: str, poses: int = 20) -> dict:
         return float(np.linalg.norm(MT.linear_blend(vin, W_input, T) - truth, axis=-1).mean() / height * 100)
 
     ops = heat_operators(v, f)
-    n = len(sk)
+    n_joints = len(sk)
 
     def heat_with(bones_=bones, c=3.0, operators=ops):
-        return S.bone_heat(v, f, bones_, n, depth_at, tol, heat=c, operators=operators)[0]
+        return S.bone_heat(v, f, bones_, n_joints, depth_at, tol, heat=c, operators=operators)[0]
 
     heat = heat_with()
-    unscaled = heat_blender_distance(v, f, bones, n, depth_at, tol, scaled=False)
+    unscaled = heat_blender_distance(v, f, bones, n_joints, depth_at, tol, ops, scaled=False)
     assert np.abs(unscaled - heat).max() < 1e-5, "heat_blender_distance no longer matches diffrig's bone heat"
     mixed = HeatOperators(ops.laplacian, mixed_areas(v, f), ops.normals, ops.components)
     out: dict = {"vertices": int(len(vin)), "poses": poses, "heat_error_pct": error(heat), "variants": {
-        "Blender's normal-scaled distance": error(heat_blender_distance(v, f, bones, n, depth_at, tol)),
+        "Blender's normal-scaled distance": error(heat_blender_distance(v, f, bones, n_joints, depth_at, tol, ops)),
         "Blender's weight ramp": error(blender_ramp(heat)),
         "mixed Voronoi areas": error(heat_with(operators=mixed)),
         "c = 1": error(heat_with(c=1.0)), "c = 6": error(heat_with(c=6.0)),
@@ -189,9 +189,7 @@ def analyse(name: str, poses: int = 20) -> dict:
     for power in (1.2, 1.5):
         out["variants"][f"sharpened, p = {power:g}"] = error(normalise(heat.astype(np.float64) ** power))
 
-    idx = np.asarray(m.input_to_vertex)  # the artist's weights on the welded vertices (copies agree)
-    first = np.full(len(v), -1)
-    first[idx[::-1]] = np.arange(len(idx))[::-1]
+    first = B.first_input(m)  # the artist's weights on the welded vertices (copies agree)
     Tw = MT.random_poses(sk.parents, p, poses, 40.0, seed=0)
     out["quality"] = {"artist": quality(v, f, G[first], Tw, ops.laplacian, ops.mass),
                       "bone heat": quality(v, f, heat.astype(np.float64), Tw, ops.laplacian, ops.mass)}

@@ -81,6 +81,13 @@ def ground_truth(name: str):
     return m, sk, G, vin
 
 
+def first_input(m) -> np.ndarray:
+    """(n_welded,) each welded vertex's first input vertex."""
+    first = np.full(len(m.vertices), -1)
+    first[m.input_to_vertex[::-1]] = np.arange(len(m.input_to_vertex))[::-1]
+    return first
+
+
 def stretch(vertices, faces, W, T) -> float:
     from diffrig.skin import metrics as MT
 
@@ -134,10 +141,7 @@ def bench(name: str, poses: int) -> dict:
     m, sk, G, vin = ground_truth(name)
     height = float(np.ptp(vin[:, 1]))
     T = MT.random_poses(sk.parents, sk.positions, poses, 40.0, seed=0)
-    # faces in input vertex order: each welded vertex's first input vertex
-    first = np.full(len(m.vertices), -1)
-    first[m.input_to_vertex[::-1]] = np.arange(len(m.input_to_vertex))[::-1]
-    faces_in = first[m.faces]
+    faces_in = first_input(m)[m.faces]  # faces in input vertex order
     res: dict = {"vertices": int(len(m.input_to_vertex)), "joints": len(sk), "poses": poses, "methods": {}}
     chosen = resolve("auto", sk.names)[0]  # the shipped prior the default fit uses, if any
     for key, method, prior in (("nearest", "nearest", None), ("heat", "heat", None),
