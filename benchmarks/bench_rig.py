@@ -1,39 +1,42 @@
 #!/usr/bin/env python
-"""Benchmark `diffrig.rig` on every mesh of ../shared/data/meshes against the recorded Pinocchio baseline.
+"""Benchmark `diffrig.rig` on every shared character (benchmarks/corpus.py) against the ground truth and
+the recorded Pinocchio baseline.
 
-    python benchmarks/bench_rig.py [--out benchmarks/results] [--meshes NAME ...] [--quick] [--readme]
+    python benchmarks/bench_rig.py [--out benchmarks/results] [--meshes NAME ...] [--quick] [--no-cli]
+                                   [--runs N] [--readme] [--merge]
 
-For each mesh:
+For each character:
 
+- outcome: "ok", "refused: MESSAGE" (`diffrig.MeshError` / `RigError`) or "crash: ..."; correct
+  when a humanoid is rigged or a non-humanoid refused (`rig_accuracy.outcome_correct`); the doubts
+  the rig's diagnostics list (`rig_accuracy.doubts_of`).
 - warm, in-process: a fresh worker process (this script with --worker) imports diffrig, calls
   `diffrig.rig` once (JIT compilation, timed as "first call"), then times `--runs` more calls (3, or
-  1 with --quick); the median of those is reported, total and per stage (`Rig.timings_s`). The
-  worker runs with the library's defaults, so without the CLI's persistent compilation cache, and
-  empties the per-mesh search-tree cache (`diffrig.mesh.surface_queries`) before each timed call.
+  1 with --quick; 0 gives the outcome and accuracy only); the median of those is reported, total and
+  per stage (`Rig.timings_s`). The worker runs with the library's defaults, so without the CLI's
+  persistent compilation cache, and empties the per-mesh search-tree cache
+  (`diffrig.mesh.surface_queries`) before each timed call.
 - peak memory: read in the worker from /proc/self/status. VmHWM at the end of the first call is the
-  peak of a process that imports diffrig and rigs the mesh once (what a script or the CLI needs);
-  then the high-water mark is reset (`echo 5 > /proc/self/clear_refs`) and VmHWM after the timed runs
-  is the peak of a warmed process rigging the mesh again. The parent also records the worker's whole
-  life ru_maxrss from os.wait4 (per child, unlike RUSAGE_CHILDREN, which is a maximum over all children).
-- cold CLI: wall time of `diffrig rig MESH -o TMPDIR` as a subprocess, with its ru_maxrss from
-  os.wait4: first one run with an empty private compilation cache (a first-ever start), then
-  `--runs` runs with the persistent cache the CLI normally uses (~/.cache/diffrig/jax or
-  $DIFFRIG_JAX_CACHE, and beside it the ahead-of-time copies of the refinement, `jax-aot`), whose
-  median is the "cold CLI" time; a run that added cache entries found the cache cold, and the
-  tables say so.
-- status: "ok", or the error message (exit status 2 with a message is a valid outcome).
-- Pinocchio's recorded wall time and peak RSS (../shared/baselines/pinocchio/results.json), with
-  the ratios ours / Pinocchio.
-- landmark accuracy where there is a ground-truth rig (MakeHuman `*_cmu_mb_rig.txt`, CesiumMan):
-  |ours - gt| / (mesh Y extent) * 100 per landmark of ../shared/data/landmarks.json, and the same for
-  Pinocchio's skeleton.out (mapped by anatomy: its "l" joints lie at -X, the character's right);
-  and "torso": the distance of our spine, chest, neck and head joints to the ground truth's central
-  chain (the polyline through its hips, spine, neck and head joints), same units, beside the
-  same distance for Pinocchio's central joints (back, shoulders, head).
+  peak of a process that imports diffrig and rigs the mesh once; then the high-water mark is reset
+  (`echo 5 > /proc/self/clear_refs`) and VmHWM after the timed runs is the peak of a warmed process
+  rigging the mesh again. The parent also records the worker's whole life ru_maxrss from os.wait4.
+- cold CLI (not with --quick or --no-cli): wall time of `diffrig rig MESH -o TMPDIR` as a
+  subprocess, with its ru_maxrss from os.wait4: first one run with an empty private compilation
+  cache (a first-ever start), then `--runs` runs with the persistent cache the CLI normally uses
+  (~/.cache/diffrig/jax or $DIFFRIG_JAX_CACHE, and beside it the ahead-of-time copies of the
+  refinement, `jax-aot`), whose median is the "cold CLI" time; a run that added cache entries found
+  the cache cold, and the tables say so.
+- Pinocchio's recorded status, wall time and peak RSS (../shared/baselines/pinocchio/results.json),
+  with the ratios ours / Pinocchio where it ran.
+- accuracy (benchmarks/rig_accuracy.py): landmark error (% of the height) and "torso" error on the
+  rule rigs (MakeHuman shapes, CesiumMan); CD-J2J (% of the largest bounding-box extent) on the
+  artists' rigs; the same for Pinocchio's skeleton.out where it has one.
 
-Writes OUT/rig.json and OUT/rig.md; --readme also replaces the text between the
-`<!-- bench:timings -->` / `<!-- /bench:timings -->` and `<!-- bench:accuracy -->` /
-`<!-- /bench:accuracy -->` markers of README.md (nothing happens where the markers are missing).
+Then summary rows per category and overall, tuning and validation apart. Writes OUT/rig.json,
+OUT/rig.md and OUT/rigs.png (benchmarks/contact_sheet.py: front and side view of every character);
+--readme also replaces the text between the `<!-- bench:timings -->`, `<!-- bench:accuracy -->` and
+`<!-- bench:characters -->` markers of README.md and their `<!-- /bench:... -->` ends (each only
+where its markers exist).
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import shutil
 import statistics
 import subprocess
@@ -53,45 +55,19 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import corpus  # noqa: E402
+import rig_accuracy  # noqa: E402
+import rig_report  # noqa: E402
+from rig_report import replace_between_markers  # noqa: E402,F401  (bench_skin, bench_motion: publish)
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 DATA = SHARED / "data"
 MESHES_DIR = DATA / "meshes"
 PINOCCHIO = SHARED / "baselines" / "pinocchio"
 RESULT_MARK = "BENCH_RESULT "
-
-# name, path under meshes/, ground-truth rig (or None), landmark convention
-MESHES = [
-    ("mh_base", "makehuman/mh_base/mh_base.obj", "makehuman/mh_base/mh_base_cmu_mb_rig.txt", "cmu_mb"),
-    ("mh_male_young", "makehuman/mh_male_young/mh_male_young.obj",
-     "makehuman/mh_male_young/mh_male_young_cmu_mb_rig.txt", "cmu_mb"),
-    ("mh_female_young", "makehuman/mh_female_young/mh_female_young.obj",
-     "makehuman/mh_female_young/mh_female_young_cmu_mb_rig.txt", "cmu_mb"),
-    ("mh_female_child", "makehuman/mh_female_child/mh_female_child.obj",
-     "makehuman/mh_female_child/mh_female_child_cmu_mb_rig.txt", "cmu_mb"),
-    ("CesiumMan", "cesium/CesiumMan.obj", "cesium/CesiumMan_rig.txt", "cesium"),
-    ("anime_female", "lowpoly/anime_female.obj", None, None),
-    ("anime_male", "lowpoly/anime_male.obj", None, None),
-    ("human_female", "lowpoly/human_female.obj", None, None),
-    ("human_male", "lowpoly/human_male.obj", None, None),
-    ("human_half_female", "open/human_half_female.obj", None, None),
-    ("human_half_male", "open/human_half_male.obj", None, None),
-    ("soma_base_body", "soma/soma_base_body.obj", None, None),
-    ("armadillo", "scan/armadillo.obj", None, None),
-]
-
-# The ground truth's central chain per convention (root to head), for the "torso" error
-CENTRAL_CHAIN = {"cmu_mb": ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head", "Head_end"),
-                 "cesium": ("Skeleton_torso_joint_1", "Skeleton_torso_joint_2", "torso_joint_3",
-                            "Skeleton_neck_joint_1", "Skeleton_neck_joint_2")}
-TORSO_JOINTS = ("spine", "chest", "neck", "head")
-PINOCCHIO_TORSO = {"back": 1, "shoulders": 0, "head": 3}  # its central joints besides the hips (2)
-
-# Pinocchio's 18-joint skeleton.out, index per anatomical landmark. Its "l" joints (4-7, 12-14) lie at
-# -X, which is the character's RIGHT (characters face +Z, left at +X); check_pinocchio_sides() verifies it.
-PINOCCHIO_LANDMARKS = {"hips": 2, "left_hip": 8, "left_knee": 9, "left_ankle": 10, "right_hip": 4,
-                       "right_knee": 5, "right_ankle": 6, "left_shoulder": 15, "left_elbow": 16,
-                       "right_shoulder": 12, "right_elbow": 13}
 
 
 # ------------------------------------------------------------------------------------------- worker
@@ -109,10 +85,12 @@ def _status_mb(field: str, pid="self") -> float | None:
 
 
 def _vm_hwm_mb() -> float | None:
+    """This process's peak resident memory (VmHWM), MB."""
     return _status_mb("VmHWM")
 
 
 def _reset_hwm() -> bool:
+    """Reset this process's VmHWM to its current RSS (Linux clear_refs); False where not allowed."""
     try:
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
@@ -146,11 +124,11 @@ def worker(mesh_path: str, runs: int) -> dict:
     try:
         r = diffrig.rig(mesh_path)
     except (diffrig.MeshError, diffrig.RigError) as exc:
-        out.update(status=f"error: {exc}", first_call_s=time.perf_counter() - t,
+        out.update(status="refused: " + rig_accuracy.short_message(exc, mesh_path), first_call_s=time.perf_counter() - t,
                    peak_rss_first_mb=_vm_hwm_mb())
         return out
     except Exception as exc:  # a crash is a result too; keep the benchmark going
-        out.update(status=f"crash: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+        out.update(status=f"crash: {type(exc).__name__}: {rig_accuracy.short_message(exc, mesh_path)}",
                    first_call_s=time.perf_counter() - t, peak_rss_first_mb=_vm_hwm_mb())
         return out
     out["first_call_s"] = time.perf_counter() - t
@@ -253,6 +231,7 @@ def run_child(cmd, env=None, timeout: float = 900.0) -> dict:
 
 
 def _worker_env() -> dict:
+    """The environment of a worker: CPU JAX, and none of the persistent compilation cache's settings."""
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", "cpu")  # as the CLI does
     for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
@@ -262,6 +241,7 @@ def _worker_env() -> dict:
 
 
 def bench_warm(mesh: Path, runs: int) -> dict:
+    """Run the worker on a mesh in a fresh process; its result with the medians of the timed runs."""
     res = run_child([sys.executable, str(Path(__file__).resolve()), "--worker", str(mesh), "--runs", str(runs)],
                     env=_worker_env())
     lines = [ln for ln in res["stdout"].splitlines() if ln.startswith(RESULT_MARK)]
@@ -280,6 +260,7 @@ def bench_warm(mesh: Path, runs: int) -> dict:
 
 
 def _cli_command() -> list[str]:
+    """The command that runs diffrig's CLI: the virtualenv's script, one on PATH, or `python -m`."""
     exe = Path(sys.executable).parent / "diffrig"
     if exe.exists():
         return [str(exe)]
@@ -288,6 +269,7 @@ def _cli_command() -> list[str]:
 
 
 def _cache_dir() -> Path:
+    """The CLI's persistent JAX compilation cache folder."""
     return Path(os.environ.get("DIFFRIG_JAX_CACHE") or Path.home() / ".cache" / "diffrig" / "jax")
 
 
@@ -297,6 +279,7 @@ def _aot_dir(cache: Path) -> Path:
 
 
 def _count_files(d: Path) -> int:
+    """Number of files under a folder (0 if it does not exist)."""
     return sum(len(f) for _, _, f in os.walk(d)) if d.is_dir() else 0
 
 
@@ -335,81 +318,6 @@ def bench_cli(mesh: Path, runs: int) -> dict:
     return out
 
 
-# ----------------------------------------------------------------------------------------- accuracy
-
-def read_pinocchio_skeleton(name: str):
-    path = PINOCCHIO / name / "skeleton.out"
-    if not path.exists():
-        return None
-    pts = {}
-    for line in path.read_text().split("\n"):
-        t = line.split()
-        if len(t) >= 4:
-            pts[int(t[0])] = [float(x) for x in t[1:4]]
-    return pts
-
-
-def check_pinocchio_sides(pts: dict) -> bool:
-    """True if the joints mapped to the character's left (+X) really have larger x than their right twins."""
-    pairs = [("left_hip", "right_hip"), ("left_knee", "right_knee"), ("left_ankle", "right_ankle"),
-             ("left_shoulder", "right_shoulder"), ("left_elbow", "right_elbow")]
-    return all(pts[PINOCCHIO_LANDMARKS[a]][0] > pts[PINOCCHIO_LANDMARKS[b]][0] for a, b in pairs)
-
-
-def landmark_errors(joints: dict, gt: dict, y_extent: float) -> dict:
-    import numpy as np
-
-    return {lm: float(np.linalg.norm(np.subtract(joints[lm], gt[lm])) / y_extent * 100.0)
-            for lm in gt if lm in joints}
-
-
-def torso_errors(joints: dict, sk, chain, y_extent: float, names=TORSO_JOINTS) -> dict:
-    """Distance of each joint `names` (ours by default) to the ground truth's central chain, % of
-    the height."""
-    import numpy as np
-
-    from diffrig.skin.bones import point_segment_distance
-
-    P = sk.positions[[sk.index(n) for n in chain]]
-    return {n: float(point_segment_distance(np.asarray([joints[n]]), P[:-1], P[1:])[0].min() / y_extent * 100)
-            for n in names}
-
-
-def accuracy(name: str, gt_rel: str, convention: str, warm: dict) -> dict | None:
-    import diffrig
-
-    landmarks = json.loads((DATA / "landmarks.json").read_text())
-    conv = landmarks["conventions"][convention]
-    sk, _ = diffrig.read_rignet(MESHES_DIR / gt_rel)
-    gt = {lm: [float(c) for c in sk.positions[sk.index(jn)]] for lm, jn in conv.items()}
-    order = [lm for lm in landmarks["landmarks"] if lm in gt]
-    out: dict = {"convention": convention, "landmarks": order}
-    if warm.get("status") == "ok":
-        ours = landmark_errors(warm["joints"], gt, warm["y_extent"])
-        out["ours"] = {lm: ours[lm] for lm in order}
-        out["ours_mean"] = statistics.fmean(ours.values())
-        out["ours_max"] = max(ours.values())
-        y_extent = warm["y_extent"]
-        if convention in CENTRAL_CHAIN and all(n in warm["joints"] for n in TORSO_JOINTS):
-            out["torso"] = torso_errors(warm["joints"], sk, CENTRAL_CHAIN[convention], y_extent)
-            out["torso_mean"] = statistics.fmean(out["torso"].values())
-    else:
-        y_extent = float(diffrig.load_mesh(MESHES_DIR / dict((m[0], m[1]) for m in MESHES)[name]).input_height)
-    pts = read_pinocchio_skeleton(name)
-    if pts is not None:
-        out["pinocchio_sides_verified"] = check_pinocchio_sides(pts)
-        pin = {lm: pts[i] for lm, i in PINOCCHIO_LANDMARKS.items()}
-        perr = landmark_errors(pin, gt, y_extent)
-        out["pinocchio"] = {lm: perr[lm] for lm in order}
-        out["pinocchio_mean"] = statistics.fmean(perr.values())
-        out["pinocchio_max"] = max(perr.values())
-        if convention in CENTRAL_CHAIN:
-            out["pinocchio_torso"] = torso_errors({n: pts[i] for n, i in PINOCCHIO_TORSO.items()}, sk,
-                                                  CENTRAL_CHAIN[convention], y_extent, tuple(PINOCCHIO_TORSO))
-            out["pinocchio_torso_mean"] = statistics.fmean(out["pinocchio_torso"].values())
-    return out
-
-
 # ----------------------------------------------------------------------------------- sanity checks
 
 def sanity(warm: dict) -> list[str]:
@@ -440,6 +348,7 @@ def sanity(warm: dict) -> list[str]:
 # ------------------------------------------------------------------------------------------ machine
 
 def machine_info() -> dict:
+    """CPU, cores, memory, versions, git commit and modified sources, load average now."""
     cpu = None
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -478,136 +387,6 @@ def machine_info() -> dict:
 
 # ------------------------------------------------------------------------------------------ reports
 
-def _f(x, nd=2):
-    return "–" if x is None else f"{x:.{nd}f}"
-
-
-def _short_status(s: str) -> str:
-    if s == "ok":
-        return "ok"
-    s = s.replace(str(MESHES_DIR) + "/", "")
-    return s if len(s) <= 60 else s[:57] + "…"
-
-
-def timings_table(res: dict) -> str:
-    rows = ["| mesh | verts | status | warm total s | warm CPU s | load | discretize | embed | refine | skin | first call s "
-            "| cold CLI s | CLI empty cache s | peak MB (1 rig / warm) | CLI peak MB (largest / all) | Pinocchio s | Pinocchio MB "
-            "| warm/P | cold/P |",
-            "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, m in res["meshes"].items():
-        w, c, p = m["warm"], m.get("cli") or {}, m["pinocchio"]
-        mt = w.get("median_timings_s", {})
-        er = c.get("empty_cache_run") or {}
-        cold = c.get("cache_warm") or []
-        cli = _f(c.get("median_wall_s")) + ("" if all(cold) else f" ({sum(not w for w in cold)} compiled)")
-        rows.append("| " + " | ".join([
-            name, str(w.get("n_input_vertices", "–")), _short_status(m["status"]),
-            _f(mt.get("total")), _f(w.get("median_cpu_s")), _f(mt.get("load")), _f(mt.get("discretize")), _f(mt.get("embed")),
-            _f(mt.get("refine")), _f(mt.get("skin")), _f(w.get("first_call_s")), cli if c else "–", _f(er.get("wall_s")),
-            f"{_f(w.get('peak_rss_first_mb'), 0)} / {_f(w.get('peak_rss_warm_mb'), 0)}",
-            f"{_f(c.get('peak_rss_mb'), 0)} / {_f(c.get('tree_peak_mb'), 0)}", _f(p.get("wall_s")), _f(p.get("peak_rss_mb"), 0),
-            _f(m.get("ratio_warm_pinocchio")), _f(m.get("ratio_cold_pinocchio"))]) + " |")
-    return "\n".join(rows)
-
-
-def accuracy_tables(res: dict) -> str:
-    acc = {n: m["accuracy"] for n, m in res["meshes"].items() if m.get("accuracy")}
-    if not acc:
-        return "(no mesh with a ground-truth rig was benchmarked)"
-    rows = ["| mesh | convention | landmarks | ours mean % | ours max % | Pinocchio mean % | Pinocchio max % "
-            "| torso: spine / chest / neck / head % (mean) | Pinocchio torso: back / shoulders / head % (mean) |",
-            "|---|---|---:|---:|---:|---:|---:|---|---|"]
-    for n, a in acc.items():
-        torso, ptorso = "–", "–"
-        if a.get("torso"):
-            torso = " / ".join(_f(a["torso"][j]) for j in TORSO_JOINTS) + f" ({_f(a['torso_mean'])})"
-        if a.get("pinocchio_torso"):
-            ptorso = (" / ".join(_f(a["pinocchio_torso"][j]) for j in PINOCCHIO_TORSO)
-                      + f" ({_f(a['pinocchio_torso_mean'])})")
-        rows.append(f"| {n} | {a['convention']} | {len(a['landmarks'])} | {_f(a.get('ours_mean'))} | "
-                    f"{_f(a.get('ours_max'))} | {_f(a.get('pinocchio_mean'))} | {_f(a.get('pinocchio_max'))} "
-                    f"| {torso} | {ptorso} |")
-    lms = json.loads((DATA / "landmarks.json").read_text())["landmarks"]
-    rows += ["", "Per landmark, error in % of the mesh height, ours / Pinocchio:", "",
-             "| landmark | " + " | ".join(acc) + " |", "|---|" + "---:|" * len(acc)]
-    for lm in lms:
-        cells = []
-        for a in acc.values():
-            o, p = (a.get("ours") or {}).get(lm), (a.get("pinocchio") or {}).get(lm)
-            cells.append("–" if o is None and p is None else f"{_f(o)} / {_f(p)}")
-        rows.append(f"| {lm} | " + " | ".join(cells) + " |")
-    return "\n".join(rows)
-
-
-def summary_line(res: dict) -> str:
-    mh = [m for n, m in res["meshes"].items() if n.startswith("mh_") and m.get("accuracy")]
-    parts = []
-    ours = [m["accuracy"]["ours_mean"] for m in mh if "ours_mean" in m["accuracy"]]
-    pin = [m["accuracy"]["pinocchio_mean"] for m in mh if "pinocchio_mean" in m["accuracy"]]
-    if ours:
-        parts.append(f"mean landmark error over {len(ours)} MakeHuman shapes: ours {statistics.fmean(ours):.2f} % "
-                     f"vs Pinocchio {statistics.fmean(pin):.2f} % of the mesh height" if pin else
-                     f"mean landmark error over {len(ours)} MakeHuman shapes: ours {statistics.fmean(ours):.2f} %")
-    big = [(n, m) for n, m in res["meshes"].items()
-           if 12_000 <= (m["warm"].get("n_input_vertices") or 0) <= 15_000 and m.get("ratio_warm_pinocchio")]
-    if big:
-        rw = statistics.fmean(m["ratio_warm_pinocchio"] for _, m in big)
-        txt = f"on the {len(big)} ~13k-vertex meshes with a Pinocchio time ({', '.join(n for n, _ in big)}): " \
-              f"warm/Pinocchio {rw:.2f}×"
-        rc = [m["ratio_cold_pinocchio"] for _, m in big if m.get("ratio_cold_pinocchio")]
-        if rc:
-            txt += f", cold CLI/Pinocchio {statistics.fmean(rc):.2f}×"
-        parts.append(txt)
-    return "; ".join(parts) + "." if parts else ""
-
-
-def render_markdown(res: dict) -> tuple[str, str, str]:
-    mi = res["machine"]
-    head = (f"Machine: {mi['cpu']}, {mi['cores']} cores, Python {mi['python']}, jax {mi['versions'].get('jax')}, "
-            f"diffrig {mi['versions'].get('diffrig')} (git {mi['git'].get('commit')}"
-            + (f", modified: {', '.join(mi['git']['modified_src'])}" if mi['git'].get('modified_src') else "")
-            + f"; sources {', '.join(sorted({m['warm'].get('src_sha', '?') for m in res['meshes'].values()}))}"
-            + f"); load average at start {mi['loadavg_start'][0]:.2f}, end {mi.get('loadavg_end', [0])[0]:.2f}. "
-            f"{'Quick run: 1 timed run, no CLI. ' if res['quick'] else ''}"
-            + "".join(f"Rerun later (load average {r['machine']['loadavg_start'][0]:.2f} at its start, "
-                      f"{r['machine']['loadavg_end'][0]:.2f} at its end): {', '.join(r['meshes'])}. "
-                      for r in res.get("reruns", [])))
-    timings = (
-        timings_table(res) + "\n\n"
-        f"Warm: median of {res['runs']} `diffrig.rig` calls in a process that has already rigged the mesh once "
-        "(each building its own search trees; stage columns are medians of `Rig.timings_s`; warm CPU: median process CPU time of those calls, all threads, which shows when the wall time was inflated by other load on the machine); first call: the compiling call in a fresh process "
-        "(library default, no persistent cache). Cold CLI: median wall time of "
-        f"{res['runs']} `diffrig rig MESH -o DIR` processes using the persistent JAX compilation cache "
-        f"({_cache_dir()}, with the refinement's ahead-of-time copy beside it; \"(k compiled)\" marks runs that added cache entries, i.e. found the cache cold; "
-        "no mark: the cache was warm for every run). CLI empty cache: one such process with an empty, "
-        "private cache (a first-ever start, which compiles). Peak MB: VmHWM of a fresh process that imports diffrig and rigs once / of the "
-        "warmed process over the timed runs (high-water mark reset in between); CLI peak: the largest single "
-        "process (ru_maxrss from wait4: the command or its solver child) / the command and its child together (their "
-        "resident memory summed, sampled every 10 ms). Pinocchio: its recorded `AttachWeights` process (embedding and bone-heat skinning, as "
-        "diffrig's totals include its own bone heat; measured single-threaded on another 2-core machine).")
-    accuracy_md = accuracy_tables(res) + "\n\nError = |joint - ground truth| / (mesh Y extent) × 100. " \
-        "Pinocchio joints mapped by anatomy (its \"l\" joints lie at -X, the character's right)."
-    return head, timings, accuracy_md
-
-
-def write_markdown(res: dict, path: Path) -> tuple[str, str]:
-    head, timings, acc = render_markdown(res)
-    checks = [f"- {n}: " + "; ".join(m["sanity"]) for n, m in res["meshes"].items() if m.get("sanity")]
-    text = ("# diffrig rig benchmark\n\n" + head + "\n\n" + (res.get("summary") or "") + "\n\n## Timings\n\n"
-            + timings + "\n\n## Accuracy\n\n" + acc + "\n\n## Sanity checks\n\n"
-            + ("\n".join(checks) if checks else "All embedded skeletons pass the plausibility checks "
-               "(left at +X, spine and limbs ordered bottom to top, feet at the bottom, inner joints inside the mesh).") + "\n")
-    path.write_text(text)
-    return timings, acc
-
-
-def replace_between_markers(text: str, tag: str, content: str) -> tuple[str, bool]:
-    pat = re.compile(r"(<!-- bench:%s -->)(.*?)(<!-- /bench:%s -->)" % (tag, tag), re.DOTALL)
-    if not pat.search(text):
-        return text, False
-    return pat.sub(lambda m: m.group(1) + "\n" + content.strip() + "\n" + m.group(3), text, count=1), True
-
-
 def publish(results: dict, md: str, out: Path, stem: str, title: str, tag: str, readme: bool) -> None:
     """OUT/<stem>.json and OUT/<stem>.md; with `readme`, md also replaces README's <!-- bench:TAG --> section."""
     out = Path(out)
@@ -624,116 +403,148 @@ def publish(results: dict, md: str, out: Path, stem: str, title: str, tag: str, 
             print(f"--readme: no <!-- bench:{tag} --> markers in README.md", file=sys.stderr)
 
 
-def update_readme(timings: str, acc: str, summary: str = "", readme: Path = REPO / "README.md") -> bool:
-    """Replace the benchmark sections of README.md between its markers; False (no change) if absent."""
-    if not readme.exists():
-        print(f"--readme: {readme} does not exist, nothing replaced")
-        return False
-    text = readme.read_text()
-    text, a = replace_between_markers(text, "timings", (summary + "\n\n" if summary else "") + timings)
-    text, b = replace_between_markers(text, "accuracy", acc)
-    if not (a or b):
-        print(f"--readme: no <!-- bench:timings --> / <!-- bench:accuracy --> markers in {readme}, nothing replaced")
-        return False
-    readme.write_text(text)
-    print(f"--readme: replaced {'timings ' if a else ''}{'accuracy' if b else ''} in {readme}")
-    return True
-
 
 # --------------------------------------------------------------------------------------------- main
 
-def bench_mesh(name, rel, gt, conv, runs, quick, pinocchio) -> dict:
-    mesh = MESHES_DIR / rel
-    warm = bench_warm(mesh, runs)
-    cli = None if quick else bench_cli(mesh, runs)
-    p = pinocchio.get(name, {})
-    entry = {"mesh": str(mesh.relative_to(DATA)), "status": warm.get("status", "?"), "warm": warm, "cli": cli,
-             "pinocchio": {"status": p.get("status"), "wall_s": p.get("wall_s"), "peak_rss_mb": p.get("peak_rss_mb")}}
-    if cli and cli.get("rc") not in (0, None) and entry["status"] == "ok":
-        entry["status"] = f"CLI exit {cli['rc']}: {cli.get('error')}"
-    if p.get("wall_s"):
+def bench_mesh(char, runs: int, cli: bool, pinocchio: dict, mesh_data) -> dict:
+    """Time, judge and measure one character; its entry of rig.json. `mesh_data`: its (vertices, faces)."""
+    warm = bench_warm(char.path, runs)
+    status = warm.get("status", "?")
+    cli_res = bench_cli(char.path, runs) if cli else None
+    p = pinocchio.get(char.name, {})
+    entry = {"mesh": str(char.path.relative_to(DATA)), "category": char.category, "source": char.source,
+             "split": char.split, "humanoid": char.humanoid, "expected": char.expected, "status": status,
+             "correct": rig_accuracy.outcome_correct(char, status),
+             "doubts": rig_accuracy.doubts_of(warm.get("diagnostics")) if status == "ok" else [],
+             "warm": warm, "cli": cli_res,
+             "pinocchio": {"status": p.get("status"), "wall_s": p.get("wall_s"), "peak_rss_mb": p.get("peak_rss_mb")},
+             "pinocchio_correct": rig_accuracy.pinocchio_correct(char, p)}
+    if cli_res and cli_res.get("rc") not in (0, None) and status == "ok":
+        entry["status"] = f"CLI exit {cli_res['rc']}: {cli_res.get('error')}"
+        entry["correct"] = False
+    if rig_accuracy.pinocchio_ran(p) and p.get("wall_s"):
         if warm.get("median_timings_s"):
             entry["ratio_warm_pinocchio"] = warm["median_timings_s"]["total"] / p["wall_s"]
-        if cli:
-            entry["ratio_cold_pinocchio"] = cli["median_wall_s"] / p["wall_s"]
-    if gt:
-        entry["accuracy"] = accuracy(name, gt, conv, warm)
+        if cli_res:
+            entry["ratio_cold_pinocchio"] = cli_res["median_wall_s"] / p["wall_s"]
+    joints = warm.get("joints") if status == "ok" else None
+    entry["accuracy"] = rig_accuracy.evaluate(char, joints, rig_accuracy.extents(*mesh_data), p)
     entry["sanity"] = sanity(warm)
     return entry
 
 
+def sheet_item(char, entry: dict, mesh_data) -> tuple:
+    """The contact sheet's item for one benchmarked character."""
+    import contact_sheet
+
+    w = entry.get("warm") or {}
+    joints = w.get("joints") if entry["status"] == "ok" else None
+    names = list(joints) if joints else None
+    parents = [names.index(p) if p is not None else -1 for p in w["parents"]] if joints else None
+    sub, colour = contact_sheet.subtitle(char, entry["status"], entry.get("doubts") or [], entry.get("accuracy"))
+    return (char.name, mesh_data[0], mesh_data[1], list(joints.values()) if joints else None, parents, sub, names,
+            colour)
+
+
+def _merge(old: dict, res: dict, order: list[str]) -> dict:
+    """Old results with these characters' entries replaced (in the corpus order), or res if incompatible."""
+    if old.get("quick") != res["quick"] or old.get("runs") != res["runs"] or old.get("format") != res["format"]:
+        print("--merge: OUT/rig.json was made with other settings or format; not merged")
+        return res
+    merged = {**old["meshes"], **res["meshes"]}
+    old["meshes"] = {n: merged[n] for n in sorted(merged, key=lambda n: order.index(n) if n in order else 999)}
+    old.setdefault("reruns", []).append({"meshes": list(res["meshes"]), "started": res["started"],
+                                         "elapsed_s": res["elapsed_s"], "machine": res["machine"]})
+    old["machine"]["loadavg_end"] = res["machine"]["loadavg_end"]
+    return old
+
+
 def main(argv=None) -> int:
+    """Benchmark the chosen characters; write rig.json, rig.md, rigs.png (and README sections)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"), help="results folder")
-    ap.add_argument("--meshes", nargs="+", metavar="NAME", help="only these meshes (names as in the tables)")
-    ap.add_argument("--quick", action="store_true", help="1 timed run per mesh, skip the CLI")
-    ap.add_argument("--runs", type=int, default=None, help="timed runs per mesh (default 3, 1 with --quick)")
+    ap.add_argument("--meshes", nargs="+", metavar="NAME", help="only these characters (names as in the manifest)")
+    ap.add_argument("--quick", action="store_true", help="1 timed run per character, skip the CLI")
+    ap.add_argument("--no-cli", action="store_true", help="skip the cold-CLI timing")
+    ap.add_argument("--runs", type=int, default=None, help="timed runs per character (default 3, 1 with --quick)")
     ap.add_argument("--readme", action="store_true", help="also update README.md between its bench markers")
     ap.add_argument("--merge", action="store_true",
-                    help="replace only these meshes' entries in an existing OUT/rig.json (e.g. to rerun some)")
+                    help="replace only these characters' entries in an existing OUT/rig.json (e.g. to rerun some)")
     ap.add_argument("--worker", metavar="MESH", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    runs = args.runs or (1 if args.quick else 3)
+    runs = args.runs if args.runs is not None else (1 if args.quick else 3)
 
     if args.worker:
-        print(RESULT_MARK + json.dumps(worker(args.worker, runs)), flush=True)
+        print(RESULT_MARK + json.dumps(worker(args.worker, runs), default=_jsonable), flush=True)
         return 0
 
     if not MESHES_DIR.is_dir():
         print(f"bench_rig: {MESHES_DIR} not found (the shared data lives in ../shared/data)", file=sys.stderr)
         return 2
-    todo = MESHES
+    chars = corpus.characters()
+    order = [c.name for c in chars]
     if args.meshes:
-        known = {m[0] for m in MESHES}
-        unknown = [n for n in args.meshes if n not in known]
+        unknown = [n for n in args.meshes if n not in order]
         if unknown:
-            print(f"bench_rig: unknown mesh {', '.join(unknown)} (known: {', '.join(sorted(known))})", file=sys.stderr)
+            print(f"bench_rig: unknown character {', '.join(unknown)} (known: {', '.join(order)})", file=sys.stderr)
             return 2
-        todo = [m for m in MESHES if m[0] in args.meshes]
+        chars = [c for c in chars if c.name in args.meshes]
+    cli = not (args.quick or args.no_cli) and runs > 0
     pinocchio = json.loads((PINOCCHIO / "results.json").read_text()) if (PINOCCHIO / "results.json").exists() else {}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"format": "diffrig-bench-rig/1", "quick": args.quick, "runs": runs, "machine": machine_info(),
+    res = {"format": "diffrig-bench-rig/2", "quick": args.quick, "no_cli": not cli, "runs": runs,
+           "machine": machine_info(), "cache_dir": str(_cache_dir()),
            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "meshes": {}}
     t0 = time.perf_counter()
-    for name, rel, gt, conv in todo:
+    meshes = {}
+    for c in chars:
         t = time.perf_counter()
-        print(f"[{name}] ...", end=" ", flush=True)
-        e = bench_mesh(name, rel, gt, conv, runs, args.quick, pinocchio)
-        res["meshes"][name] = e
+        print(f"[{c.name}] ...", end=" ", flush=True)
+        meshes[c.name] = rig_accuracy.read_obj(c.path)
+        e = bench_mesh(c, runs, cli, pinocchio, meshes[c.name])
+        res["meshes"][c.name] = e
         mt = e["warm"].get("median_timings_s", {})
-        acc = e.get("accuracy") or {}
-        print(f"{_short_status(e['status'])}; warm {_f(mt.get('total'))} s"
-              + (f", cold CLI {_f(e['cli']['median_wall_s'])} s" if e.get("cli") else "")
-              + (f", landmark error {_f(acc.get('ours_mean'))} %" if acc.get("ours_mean") is not None else "")
+        lm, cd = rig_report._lm(e, "ours"), rig_report._cd(e, "ours")
+        print(f"{rig_report.short_status(e['status'], 100)} ({'correct' if e['correct'] else 'WRONG'})"
+              + (f"; {len(e['doubts'])} doubt(s)" if e["doubts"] else "")
+              + (f"; warm {mt['total']:.2f} s" if mt.get("total") is not None else "")
+              + (f", cold CLI {e['cli']['median_wall_s']:.2f} s" if e.get("cli") else "")
+              + (f", landmark error {lm:.2f} %" if lm is not None else "")
+              + (f", CD-J2J {cd:.2f} %" if cd is not None else "")
               + (f", CHECKS: {'; '.join(e['sanity'])}" if e["sanity"] else "")
               + f" ({time.perf_counter() - t:.0f} s)", flush=True)
-        tmp = out / "rig.json.tmp"
-        tmp.write_text(json.dumps(res, indent=1))  # progress so far
+        (out / "rig.json.tmp").write_text(json.dumps(res, indent=1, default=_jsonable))  # progress so far
     res["machine"]["loadavg_end"] = list(os.getloadavg())
     res["elapsed_s"] = time.perf_counter() - t0
     if args.merge and (out / "rig.json").exists():
-        old = json.loads((out / "rig.json").read_text())
-        if old.get("quick") == res["quick"] and old.get("runs") == res["runs"]:
-            merged = {**old["meshes"], **res["meshes"]}
-            order = [m[0] for m in MESHES]
-            old["meshes"] = {n: merged[n] for n in sorted(merged, key=lambda n: order.index(n) if n in order else 99)}
-            old.setdefault("reruns", []).append({"meshes": list(res["meshes"]), "started": res["started"],
-                                                 "elapsed_s": res["elapsed_s"], "machine": res["machine"]})
-            old["machine"]["loadavg_end"] = res["machine"]["loadavg_end"]
-            res = old
-        else:
-            print("--merge: OUT/rig.json was made with other --quick/--runs settings; not merged")
-    res["summary"] = summary_line(res)
-    (out / "rig.json.tmp").write_text(json.dumps(res, indent=1))
+        res = _merge(json.loads((out / "rig.json").read_text()), res, order)
+    res["summary_rows"] = rig_report.summarise(res)
+    res["summary"] = rig_report.summary_line(res)
+    (out / "rig.json.tmp").write_text(json.dumps(res, indent=1, default=_jsonable))
     os.replace(out / "rig.json.tmp", out / "rig.json")
-    timings, acc = write_markdown(res, out / "rig.md")
+    import contact_sheet
+
+    t = time.perf_counter()
+    by_name = {c.name: c for c in corpus.characters()}
+    items = [sheet_item(by_name[n], e, meshes[n] if n in meshes else rig_accuracy.read_obj(DATA / e["mesh"]))
+             for n, e in res["meshes"].items() if n in by_name]
+    sheet = contact_sheet.draw(items, out / "rigs.png")
+    print(f"wrote {sheet} ({time.perf_counter() - t:.1f} s)")
+    sections = rig_report.write_markdown(res, out / "rig.md", sheet=sheet.name)
     print(f"wrote {out / 'rig.json'} and {out / 'rig.md'} ({time.perf_counter() - t0:.0f} s)")
     if res["summary"]:
         print(res["summary"])
     if args.readme:
-        update_readme(timings, acc, res["summary"])
+        rig_report.update_readme(sections, res["summary"])
     return 0
+
+
+def _jsonable(x):
+    """JSON for what json cannot write itself: numpy arrays and scalars as lists and numbers, else str."""
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    return str(x)
 
 
 if __name__ == "__main__":

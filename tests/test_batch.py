@@ -473,4 +473,4 @@ def test_plan_redoes_a_result_rigged_with_another_orientation_setting(tmp_path):
     assert [r.status for r in same.decided] == ["skipped"] and same.run == ()
     # manifests written before the setting existed read as rigged without it
     old = Record.from_json({k: v for k, v in prev["a"].to_json().items() if k != "fix_orientation"})
-    assert old.fix_orientation is False
+    assert old.fix_orientation is None

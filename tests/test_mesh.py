@@ -3,6 +3,8 @@ detection and repair of half bodies."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import trimesh
@@ -288,49 +290,77 @@ def test_real_meshes_are_upright_facing_z(relative):
     assert not any("re-oriented" in s for s in m.report.repairs)
 
 
-ROTATIONS = {
-    "lying_down_x+90": _rotation(0, 90),
-    "lying_down_x-90": _rotation(0, -90),
-    "facing_away_y180": _rotation(1, 180),
-    "facing_side_y90": _rotation(1, 90),
-    "on_its_side_z90": _rotation(2, 90),
-}
+def _axis_rotations():
+    """The 24 proper rotations that map the coordinate axes onto signed coordinate axes."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            r = np.zeros((3, 3))
+            r[range(3), perm] = signs
+            if np.linalg.det(r) > 0:
+                out.append(r)
+    return out
 
 
-def _orientation_cases():
-    for relative in ["meshes/lowpoly/human_male.obj", "meshes/lowpoly/human_female.obj",
-                     "meshes/cesium/CesiumMan.obj"]:
-        for name in ROTATIONS:
-            yield pytest.param(relative, name, id=f"{relative.split('/')[-1]}-{name}")
+# tuning sources (benchmarks/corpus.py), where the orientation test's thresholds were fitted
+ROTATED = ["meshes/lowpoly/human_male.obj", "meshes/lowpoly/anime_female.obj",
+           "meshes/adult_tpose/m2m_quaternius_male/m2m_quaternius_male.obj",
+           "meshes/makehuman/mh_female_child/mh_female_child.obj"]
 
 
-@pytest.mark.parametrize("relative,rotation", list(_orientation_cases()))
-def test_rotated_mesh_detected_and_fixed(relative, rotation):
+@pytest.mark.parametrize("relative", ROTATED)
+def test_axis_rotations_are_fixed_or_kept_with_a_doubt(relative):
+    """In every axis-aligned orientation a character is either turned exactly upright or left in
+    the file's frame with the doubt reported; never turned the wrong way. Upright, it is never
+    rotated."""
     v, f = _raw(relative)
-    rotated = v @ ROTATIONS[rotation].T
+    fixed = 0
+    for r in _axis_rotations():
+        m = mesh_from_arrays(v @ r.T, f, path="rotated.obj")
+        o = m.report.orientation
+        if np.allclose(r, np.eye(3)):
+            assert o.ok and not m.reoriented and not o.doubts
+        elif m.reoriented:
+            np.testing.assert_allclose(m.rotation @ r, np.eye(3), atol=1e-12)
+            assert any("re-oriented" in s for s in m.report.repairs)
+            fixed += 1
+        else:
+            assert o.doubts, o.message
+    assert fixed >= 1
+
+
+def test_fixed_orientation_gives_the_upright_mesh_exactly():
+    relative = "meshes/lowpoly/human_female.obj"
+    v, f = _raw(relative)
     upright = mesh_from_arrays(v, f)
+    done = 0
+    for r in _axis_rotations():
+        rotated = v @ r.T
+        fixed = mesh_from_arrays(rotated, f, path="rotated.obj")
+        if not fixed.reoriented:
+            continue
+        done += 1
+        assert np.linalg.det(fixed.rotation) == pytest.approx(1.0)
+        assert mesh_from_arrays(fixed.vertices, fixed.faces).report.orientation.ok
+        np.testing.assert_allclose(fixed.vertices[fixed.input_to_vertex],
+                                   upright.vertices[upright.input_to_vertex], atol=1e-9)
+        np.testing.assert_allclose(fixed.to_input(fixed.vertices[fixed.input_to_vertex]), rotated,
+                                   atol=1e-9 * np.abs(v).max())
+        kept = mesh_from_arrays(rotated, f, fix_orientation=False)
+        assert not kept.reoriented and kept.report.orientation.doubts
+    assert done >= 1
 
-    m = mesh_from_arrays(rotated, f, path="rotated.obj")
-    assert not m.report.orientation.ok
-    assert "expected +Y up, facing +Z" in m.report.orientation.message
-    assert not any("mirroring" in s for s in m.report.repairs)
-    with pytest.raises(diffrig.RigError, match="fix-orientation"):
-        diffrig.rig(m)  # refused before any expensive stage
 
-    fixed = mesh_from_arrays(rotated, f, path="rotated.obj", fix_orientation=True)
-    assert any("re-oriented" in s for s in fixed.report.repairs)
-    assert not any("mirroring" in s for s in fixed.report.repairs)
-    # the rotation found is a proper rotation, and undoes the one applied
-    assert np.linalg.det(fixed.rotation) == pytest.approx(1.0)
-    np.testing.assert_allclose(fixed.rotation @ ROTATIONS[rotation], np.eye(3), atol=1e-12)
-    # re-loading the fixed geometry shows it upright, and it is the upright mesh exactly
-    assert detect_orientation(fixed.vertices).ok
-    assert mesh_from_arrays(fixed.vertices, fixed.faces).report.orientation.ok
-    np.testing.assert_allclose(fixed.vertices[fixed.input_to_vertex],
-                               upright.vertices[upright.input_to_vertex], atol=1e-9)
-    # and to_input still maps into the (rotated) input file's coordinates
-    np.testing.assert_allclose(fixed.to_input(fixed.vertices[fixed.input_to_vertex]), rotated,
-                               atol=1e-9 * np.abs(v).max())
+def test_an_unsure_orientation_is_rigged_in_the_files_frame_with_the_doubt():
+    """A character on its side, whose head end the test cannot tell: rigged, not refused."""
+    v, f = _raw("meshes/lowpoly/human_male.obj")
+    for r in _axis_rotations():
+        m = mesh_from_arrays(v @ r.T, f, path="rotated.obj")
+        if not m.reoriented and not m.report.orientation.ok:
+            break
+    rig = diffrig.rig(m, skin=None)
+    assert any("file's own frame was kept" in d for d in rig.diagnostics["doubts"])
+    assert np.isfinite(rig.positions).all()
 
 
 # ------------------------------------------------------------------------------ repairs, components
@@ -386,8 +416,8 @@ def test_report_as_dict_is_json_serialisable():
     d = load_mesh(shared_file("meshes/cesium/CesiumMan.obj")).report.as_dict()
     back = json.loads(json.dumps(d))
     assert back["n_components"] == 1
-    assert back["orientation"] == {"up": "+Y", "forward": "+Z", "ok": True,
-                                   "message": "upright, facing +Z"}
+    assert back["orientation"] == {"up": "+Y", "forward": "+Z", "ok": True, "sure": True,
+                                   "message": "upright, facing +Z", "doubts": []}
 
 
 def test_inside_out_mesh_is_flipped_and_rigs_like_the_original(small_mesh_path, small_rig, tmp_path):

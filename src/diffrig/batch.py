@@ -100,7 +100,7 @@ class Settings:
     hooks: tuple = ()
     clips: tuple = ()  # absolute paths of BVH clips retargeted onto every mesh
     clip_hashes: tuple = ()  # their content hashes (part of what a rerun compares)
-    fix_orientation: bool = False  # rotate meshes that lie down or face away (`pipeline.rig`)
+    fix_orientation: bool | None = None  # `pipeline.rig`'s: None auto, True force, False keep
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,7 @@ class Record:
     duplicate_of: str | None = None
     reused: bool = False
     clips: tuple = ()  # content hashes of the clips added to character.glb
-    fix_orientation: bool = False  # the mesh was rigged with fix_orientation
+    fix_orientation: bool | None = None  # the fix_orientation the mesh was rigged with
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -501,7 +501,7 @@ def _rig_one(request: dict) -> dict:
     tmp = os.path.join(outdir, f".{name}.tmp-{os.getpid()}")
     try:
         r = pipeline.rig(request["input"], skin=request["method"],
-                         fix_orientation=bool(request.get("fix_orientation")),
+                         fix_orientation=request.get("fix_orientation"),
                          progress=lambda s: stage.__setitem__(0, s))
         if not np.all(np.isfinite(r.positions)):
             stage[0] = "refine"
@@ -922,7 +922,7 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
               client=None, method: str = "heat", force: bool = False,
               timeout_s: float | None = DEFAULT_TIMEOUT_S, memory_limit=None,
               progress: bool | None = None, on_record=None, report: bool = True,
-              clips=(), fix_orientation: bool = False) -> BatchResult:
+              clips=(), fix_orientation: bool | None = None) -> BatchResult:
     """Rig every mesh of `input_path` (a folder, a text file of paths, one mesh, or a list of paths)
     on Dask and write OUTDIR/<name>/, OUTDIR/manifest.jsonl and OUTDIR/report.html.
 
@@ -934,7 +934,7 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
     too); progress: a progress bar (None: when stderr is a terminal); on_record: called with each
     Record right after it is written to the manifest; clips: BVH files retargeted onto every mesh
     (one glTF animation each, `pipeline.animate`), checked before anything runs; fix_orientation:
-    rotate meshes that lie down or face away (else they fail with that message). Raises BatchError
+    as `pipeline.rig`'s (None: rotate meshes that surely lie down or face away). Raises BatchError
     for user mistakes.
     """
     started = time.perf_counter()
@@ -948,7 +948,7 @@ def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str 
     settings = Settings(method=method, timeout_s=timeout_s or None, memory_limit=limit,
                         cache_dir=_cache_dir(local=client is None and scheduler is None),
                         hooks=_hooks(), clips=clip_paths, clip_hashes=clip_hashes,
-                        fix_orientation=bool(fix_orientation))
+                        fix_orientation=fix_orientation)
     manifest_path = os.path.join(outdir, MANIFEST)
     records: list = []
     with _locked(outdir):

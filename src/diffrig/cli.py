@@ -27,8 +27,13 @@ def _enable_compilation_cache() -> None:
 
 
 def _fix_orientation_argument(p) -> None:
-    p.add_argument("--fix-orientation", action="store_true",
-                   help="rotate a mesh that lies down or faces away to +Y up, facing +Z")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--fix-orientation", dest="fix_orientation", action="store_const", const=True,
+                   default=None, help="rotate a mesh that seems to lie down or face away to +Y up, "
+                                      "facing +Z even when the orientation test is unsure (by "
+                                      "default only a sure finding is applied)")
+    g.add_argument("--keep-orientation", dest="fix_orientation", action="store_const", const=False,
+                   help="use the file's own frame as +Y up, facing +Z, whatever the test finds")
 
 
 def _parser() -> argparse.ArgumentParser:

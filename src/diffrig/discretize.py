@@ -121,7 +121,8 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     inside = inside_mask(v, f, origin, h, shape)
     exact = np.flatnonzero(dilate(inside, 2))
     pts = grid_points(exact, origin, h, shape)
-    d2, _, closest = surface_queries(v, f).squared_distance(pts)
+    shell = f if n_components(f, len(v)) < 2 else outer_faces(v, f, h)
+    d2, _, closest = surface_queries(v, shell).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
     depth = np.full(inside.size, np.float32(FAR_PLACEHOLDER * h))
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
@@ -176,6 +177,36 @@ def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
 def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
     """Positions (n, 3) of the grid points with these flat (C-order) indices."""
     return origin + h * np.stack(np.unravel_index(flat, shape), axis=-1)
+
+
+def n_components(faces: np.ndarray, n_vertices: int) -> int:
+    """Number of edge-connected pieces of a triangle mesh (unreferenced vertices not counted)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    n, label = connected_components(a, directed=False)
+    return int(len(np.unique(label[np.unique(faces)])))
+
+
+def outer_faces(v: np.ndarray, f: np.ndarray, h: float) -> np.ndarray:
+    """The faces of a multi-part mesh that bound its solid: those with the outside on one side.
+
+    A part pushed into another (a leg inside its trouser, eyes in the head, a hand in a glove) has
+    faces with the inside on both sides; distances measured to them would cut the solid into
+    pieces that the sphere graph cannot join. Each face is tested at its centroid, a third of the
+    grid spacing along its normal on either side (generalised winding number > 1/2)."""
+    from .mesh import surface_queries
+
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    c = tri.mean(axis=1)
+    step = (h / 3.0) * n
+    inside = surface_queries(v, f).inside(np.concatenate([c + step, c - step]))
+    keep = ~(inside[: len(f)] & inside[len(f):])
+    return np.ascontiguousarray(f[keep]) if keep.sum() >= 4 else f
 
 
 def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.ndarray:

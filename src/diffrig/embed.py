@@ -57,6 +57,7 @@ class Embedding:
     expanded: int
     threshold: float
     terms: dict = field(default_factory=dict)
+    doubts: tuple[str, ...] = ()  # what looks unlike a humanoid but did not stop the embedding
 
 
 def _unit(v):
@@ -78,12 +79,13 @@ class _Problem:
         self.lowest = float((c[:, 1] - r).min())
         fat = set(sk.fat)
         kids = sk.children
+        side = self.sides()
         self.cands = []
         for k, j in enumerate(red.joints):
             if j in fat:
                 cand = np.arange(min(50, self.n))
             elif not kids[j]:
-                cand = np.flatnonzero(disc.extremity)
+                cand = np.flatnonzero(disc.extremity & (side[j] * (c[:, 0] - c[0, 0]) >= 0))
             else:
                 cand = np.arange(self.n)
             self.cands.append(cand)
@@ -113,6 +115,18 @@ class _Problem:
         self._blocks: dict = {}
         self._membership: dict = {}
         self._path_cache: dict = {}
+
+    def sides(self) -> np.ndarray:
+        """+1 / -1 for the template's joints of a mirror pair at +X / -X, 0 for the others.
+
+        In the canonical frame (the character's left at +X) a left leaf joint lies on the +X side of
+        the torso's sphere, a right one on the -X side: the search is kept to that side, so that
+        legs joined by a dress or limbs touching the body are not crossed."""
+        sk = self.sk
+        mirror = sk.mirror_of()
+        x = sk.positions[:, 0] - sk.positions[0, 0]
+        paired = np.array([mirror[j] != j for j in range(len(sk))])
+        return np.where(paired & (np.abs(x) > 1e-9), np.sign(x), 0.0)
 
     # ------------------------------------------------------------------ paths and sub-bones
     def path(self, a: int, b: int) -> np.ndarray:
@@ -416,7 +430,10 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
         if res is not None:
             break
     if res is None:
-        raise ValueError("no skeleton embedding found (the shape does not look humanoid)")
+        return Embedding(spheres=(), positions=box_fit(disc, sk, vertices), penalty=float("inf"),
+                         expanded=0, threshold=float("inf"), doubts=(
+                             "no embedding met the humanoid penalties (legs or arms not found as "
+                             "separate limbs); the template was fitted to the mesh's box instead",))
     placed, cost, expanded, prob = res
     red = prob.red
     pos = np.zeros((len(sk), 3))
@@ -428,10 +445,34 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
             pos[j] = x
     pos = _extend_leaves(disc, sk, pos, vertices)
     problem = humanoid_problem(prob, placed)
-    if problem:
-        raise ValueError(f"does not look humanoid: {problem}")
     return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
-                     threshold=th)
+                     threshold=th, doubts=(problem,) if problem else ())
+
+
+def box_fit(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None) -> np.ndarray:
+    """The template stretched onto the mesh's bounding box, its arms turned towards the mesh's
+    outermost points on each side: a skeleton of the right size and sides where no embedding was
+    found (the refinement then centres it in the mesh)."""
+    pts = disc.centers if vertices is None else vertices
+    lo, hi = pts.min(0), pts.max(0)
+    t = sk.positions
+    t_lo, t_hi = t.min(0), t.max(0)
+    scale = (hi - lo) / np.maximum(t_hi - t_lo, 1e-9)
+    scale[0] = scale[2] = scale[1]  # the template's own proportions across; its height along Y
+    pos = lo + (t - t_lo) * scale
+    pos[:, [0, 2]] += disc.centers[0, [0, 2]] - pos[0, [0, 2]]
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        chain = [f"{side}_{n}" for n in ("shoulder", "elbow", "wrist", "hand_end")]
+        if not all(n in sk.names for n in chain):
+            continue
+        idx = [sk.index(n) for n in chain]
+        upper = pts[pts[:, 1] > pos[sk.index(chain[0]), 1] - 0.3 * (hi[1] - lo[1])]
+        tip = upper[np.argmax(sign * upper[:, 0])]
+        bones = np.linalg.norm(np.diff(t[idx], axis=0), axis=1)
+        frac = np.concatenate([[0.0], np.cumsum(bones)]) / max(bones.sum(), 1e-9)
+        start = pos[idx[0]]
+        pos[idx] = start + frac[:, None] * (tip - start)
+    return pos
 
 
 def humanoid_problem(prob: "_Problem", placed) -> str | None:

@@ -12,7 +12,7 @@ Orientation convention (as in ../shared/data): +Y up, facing +Z, character's lef
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -59,13 +59,16 @@ class Orientation:
 
     up: tuple[int, int]  # (axis, sign)
     forward: tuple[int, int]
-    ok: bool
+    ok: bool  # the file is already +Y up, facing +Z
     message: str
+    sure: bool = True  # every cue agreed clearly (else `doubts` says which did not)
+    doubts: tuple[str, ...] = ()
 
     def as_dict(self) -> dict:
         names = "XYZ"
         fmt = lambda a: ("+" if a[1] > 0 else "-") + names[a[0]]
-        return {"up": fmt(self.up), "forward": fmt(self.forward), "ok": self.ok, "message": self.message}
+        return {"up": fmt(self.up), "forward": fmt(self.forward), "ok": self.ok, "sure": self.sure,
+                "message": self.message, "doubts": list(self.doubts)}
 
 
 @dataclass(frozen=True)
@@ -488,53 +491,97 @@ def mirror_half_body(vertices, faces, axis: int, plane: float, tol: float):
     return np.vstack([v, m]), all_f
 
 
-def detect_orientation(vertices: np.ndarray) -> Orientation:
-    """Guess the up and forward axes of a standing humanoid (A-pose or T-pose).
+# Thresholds of the orientation test, fitted on the tuning sources of ../shared/data (their
+# characters and their 24 axis-aligned rotations; benchmarks/corpus.py has the split).
+LYING_RATIO = 0.6  # the Y extent below this fraction of the largest, and the smallest: lying down
+MIRROR_SURE = 0.35  # lateral axis: its mirror gap below this fraction of the other candidate's
+TOE_SURE = 0.05  # forward sign: feet reaching this fraction of the height further forward than back
+UP_SURE = 0.3  # up sign: the width cues' evidence (see _up_sign) needed to turn a mesh over
 
-    - the left-right axis is the one the body is most mirror-symmetric about;
-    - of the other two, the up axis is the longer one; its sign puts the narrow end (head) on top and the
-      wide end (two feet) at the bottom;
-    - forward is the remaining axis; its sign points to where the toes stick out of the lowest slab.
-    """
+
+def _mirror_gaps(p: np.ndarray, ext: np.ndarray) -> np.ndarray:
+    """Mean gap between a sample of the points mirrored about each axis and the points (÷ extent)."""
     from scipy.spatial import cKDTree
 
-    c = 0.5 * (vertices.min(0) + vertices.max(0))
-    p = vertices - c
-    ext = np.ptp(vertices, axis=0)
     rng = np.random.default_rng(0)
     sample = p[rng.choice(len(p), size=min(len(p), 2000), replace=False)]
-    mirrored = np.repeat(sample[None], 3, axis=0)  # the sample mirrored about each axis in turn
+    mirrored = np.repeat(sample[None], 3, axis=0)
     for a in range(3):
         mirrored[a, :, a] *= -1
     # gaps are capped at 5 % of the extent: a larger one says "not the mirror axis" as well as its
-    # exact value would, and the search for it (a sample mirrored head to foot) is the slow part
+    # exact value would, and the search for it is the slow part
     cap = 0.05 * ext.max()
     gap = cKDTree(p).query(mirrored.reshape(-1, 3), distance_upper_bound=cap, workers=-1)[0]
-    asym = np.minimum(gap, cap).reshape(3, -1).mean(axis=1) / ext.max()
-    lr = int(np.argmin(asym))
-    others = [a for a in range(3) if a != lr]
-    up = others[int(np.argmax(ext[others]))]
-    if abs(ext[others[0]] - ext[others[1]]) < 0.1 * ext.max() and 1 in others:
-        up = 1  # ambiguous (e.g. T-pose seen from the side): trust the file's Y
-    fwd = [a for a in others if a != up][0]
+    return np.minimum(gap, cap).reshape(3, -1).mean(axis=1) / ext.max()
+
+
+def _up_sign(p: np.ndarray, up: int, lr: int) -> float:
+    """Evidence that the head is at +up (> 0) or at -up (< 0), in [-1, 1].
+
+    Two cues of a standing humanoid: the feet at the bottom are spread wider than the head at the
+    top, and the widest horizontal span (the arms, in T- or A-pose) lies above mid-height."""
     h = p[:, up]
-    lo_slab = h < h.min() + 0.05 * ext[up]
-    hi_slab = h > h.max() - 0.05 * ext[up]
+    lo, hi = h.min(), h.max()
+    t = (h - lo) / max(hi - lo, 1e-12)
     spread = lambda s: np.abs(p[s, lr]).mean() if s.any() else 0.0
-    up_sign = 1 if spread(lo_slab) >= spread(hi_slab) else -1
-    hs = h * up_sign
-    foot = hs < hs.min() + 0.04 * ext[up]
-    shin = (hs > hs.min() + 0.08 * ext[up]) & (hs < hs.min() + 0.2 * ext[up])
+    bottom, top = spread(t < 0.05), spread(t > 0.95)
+    feet = (bottom - top) / max(bottom + top, 1e-12)
+    bands = np.minimum((t * 20).astype(int), 19)
+    width = np.zeros(20)
+    np.maximum.at(width, bands, np.abs(p[:, lr]))
+    arms = (np.argmax(width) + 0.5) / 20 - 0.5
+    return float(np.clip(0.5 * feet + arms, -1, 1))
+
+
+def detect_orientation(vertices: np.ndarray) -> Orientation:
+    """Guess the up and forward axes of a standing humanoid, and whether the guess is sure.
+
+    The file's +Y is taken as up unless the mesh is clearly lying down (its Y extent the smallest
+    and well below the largest). The left-right axis is the horizontal one the body is most
+    mirror-symmetric about; forward is the remaining one, its sign where the toes stick out of the
+    lowest slab. Only a sure guess (`Orientation.sure`) is applied by default; anything else is
+    reported as a doubt."""
+    c = 0.5 * (vertices.min(0) + vertices.max(0))
+    p = vertices - c
+    ext = np.ptp(vertices, axis=0)
+    gaps = _mirror_gaps(p, ext)
+    doubts = []
+    lying = ext[1] == ext.min() and ext[1] < LYING_RATIO * ext.max()
+    if lying:
+        others = [0, 2]
+        lr = others[int(np.argmin(gaps[others]))]
+        up = [a for a in others if a != lr][0]
+        cue = _up_sign(p, up, lr)
+        up_sign = 1 if cue >= 0 else -1
+        if abs(cue) < UP_SURE:
+            doubts.append("which end is the head is unclear")
+    else:
+        up, up_sign = 1, 1
+        lr = 0 if gaps[0] <= gaps[2] else 2
+        if _up_sign(p, up, lr) < 0:  # head and feet look swapped: then the feet cue below is moot
+            doubts.append("the head may be at -Y")
+    fwd = 3 - up - lr
+    if gaps[lr] > MIRROR_SURE * gaps[fwd]:
+        doubts.append("the left-right axis is unclear (the body is not mirror-symmetric)")
+    h = p[:, up] * up_sign
+    foot = h < h.min() + 0.04 * ext[up]
+    shin = (h > h.min() + 0.08 * ext[up]) & (h < h.min() + 0.2 * ext[up])
     z = p[:, fwd]
-    foot_mid = 0.5 * (z[foot].max() + z[foot].min())
     shin_mid = np.median(z[shin]) if shin.any() else np.median(z)
-    fwd_sign = 1 if foot_mid >= shin_mid else -1
-    ok = (up, up_sign) == (1, 1) and (fwd, fwd_sign) == (2, 1)
+    toe = ((z[foot].max() - shin_mid) - (shin_mid - z[foot].min())) / ext[up]
+    fwd_sign = 1 if toe >= 0 else -1
+    if abs(toe) < TOE_SURE:
+        doubts.append("which way it faces is unclear")
+    canonical = (up, up_sign) == (1, 1) and (fwd, fwd_sign) == (2, 1)
     names = "XYZ"
-    msg = "upright, facing +Z" if ok else (
-        f"character appears to have up = {'+-'[up_sign < 0]}{names[up]} and forward = "
-        f"{'+-'[fwd_sign < 0]}{names[fwd]} (expected +Y up, facing +Z)")
-    return Orientation((up, up_sign), (fwd, fwd_sign), ok, msg)
+    fmt = lambda a, s: f"{'+-'[s < 0]}{names[a]}"
+    msg = "upright, facing +Z" if canonical else (
+        f"character appears to have up = {fmt(up, up_sign)} and forward = {fmt(fwd, fwd_sign)} "
+        "(expected +Y up, facing +Z)")
+    if canonical:  # the guess agrees with the file's frame: only a doubt about up remains
+        doubts = [d for d in doubts if "head" in d]
+    return Orientation((up, up_sign), (fwd, fwd_sign), canonical, msg, sure=not doubts,
+                       doubts=tuple(doubts))
 
 
 def orientation_rotation(o: Orientation) -> np.ndarray:
@@ -547,9 +594,12 @@ def orientation_rotation(o: Orientation) -> np.ndarray:
     return np.stack([x, up, fw])
 
 
-def load_mesh(path, *, fix_orientation: bool = False, repair: bool = True) -> Mesh:
+def load_mesh(path, *, fix_orientation: bool | None = None, repair: bool = True) -> Mesh:
     """Read a mesh file (OBJ, OFF, PLY, STL, glTF/GLB), validate, weld and normalise it.
 
+    fix_orientation: None rotates a mesh that lies down or faces away into +Y up, facing +Z when
+    `detect_orientation` is sure of it; True applies the detected frame even when unsure; False
+    keeps the file's frame.
     Raises MeshError with a one-line message on any problem a user can fix.
     """
     path = os.fspath(path)
@@ -565,7 +615,7 @@ def load_mesh(path, *, fix_orientation: bool = False, repair: bool = True) -> Me
     return mesh_from_arrays(v, f, path=path, fix_orientation=fix_orientation, repair=repair)
 
 
-def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repair=True) -> Mesh:
+def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=None, repair=True) -> Mesh:
     """Build a normalised `Mesh` from raw arrays (see `load_mesh`)."""
     where = path or "<arrays>"
     v_in = np.asarray(vertices, dtype=np.float64)
@@ -610,9 +660,13 @@ def mesh_from_arrays(vertices, faces, *, path=None, fix_orientation=False, repai
 
     orient = detect_orientation(v)
     rotation = np.eye(3)
-    if not orient.ok and fix_orientation:
+    apply = orient.sure if fix_orientation is None else bool(fix_orientation)
+    if not orient.ok and apply:
         rotation = orientation_rotation(orient)
         repairs.append(f"re-oriented: {orient.message}")
+    elif not orient.ok:
+        orient = replace(orient, doubts=orient.doubts + (
+            f"{orient.message}; the file's own frame was kept",))
     vr = v @ rotation.T
     lo, hi = vr.min(0), vr.max(0)
     centre = 0.5 * (lo + hi)

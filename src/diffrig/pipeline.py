@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .humanoid_check import refusal as humanoid_refusal
 from .mesh import Mesh, MeshError, load_mesh
 from .skeleton import LANDMARKS, Skeleton, humanoid
 
@@ -97,7 +98,7 @@ def _one_blas_thread(fn):
 
 
 @_one_blas_thread
-def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False,
+def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None = None,
         refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
         skin_prior="auto", progress=None, solver=None) -> Rig:
     """Embed a skeleton in a humanoid mesh and skin it.
@@ -121,9 +122,6 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     with _timed(timings, "load", progress):
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
     where = m.path or "<mesh>"
-    orient = m.report.orientation if m.report else None
-    if orient is not None and not orient.ok and not fix_orientation and not m.reoriented:
-        raise RigError(where, orient.message + "; rerun with --fix-orientation to rotate it")
     with _timed(timings, "discretize", progress):
         try:
             d = disc_mod.discretize(m.vertices, m.faces, resolution=resolution)
@@ -134,6 +132,12 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
             e = embed_mod.embed(d, template, m.vertices)
         except ValueError as exc:
             raise RigError(where, str(exc)) from None
+        orient = m.report.orientation if m.report else None
+        why = humanoid_refusal(m.vertices, d.grid.depth > 0, template.names, e.positions,
+                               embedded=bool(e.spheres), spacing=d.spacing,
+                               orientation_doubt=bool(orient is not None and orient.doubts))
+        if why:
+            raise RigError(where, why)
     positions = e.positions
     diag = {
         "mesh": m.report.as_dict() if m.report else {},
@@ -146,6 +150,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool = False
     if e.threshold > 1.0:
         diag["embedding"]["warning"] = ("no embedding under Pinocchio's penalty bound 1; the best one "
                                         f"under {e.threshold:g} was used")
+    diag["doubts"] = [*(orient.doubts if orient is not None else ()), *e.doubts]
     ops = None  # bone heat's skeleton-free part, made while the refinement solves
     if refine:
         from . import refine as refine_mod
@@ -183,7 +188,7 @@ def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, dis
 
 
 @_one_blas_thread
-def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orientation: bool = False,
+def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orientation: bool | None = None,
              prior="auto", progress=None) -> Rig:
     """Skin a GIVEN skeleton (positions in the mesh file's coordinates) without embedding one.
 

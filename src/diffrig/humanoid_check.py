@@ -1,0 +1,109 @@
+"""Is it a humanoid? Only what clearly is not one is refused; everything else is rigged.
+
+Three plain measurements of the upright mesh and its embedding, each with a threshold fitted on the
+tuning sources of ../shared/data (benchmarks/corpus.py) and set well clear of every tuning humanoid:
+
+- supports: separate pieces of the solid in the lowest slab (two feet, or one hem; a chair or a
+  quadruped stands on four);
+- length: extent front to back against height (a quadruped is longer than tall);
+- arms: how far the embedded hands reach sideways from the chest (an armless walker has none to
+  reach with). Only for templates with the default arm joints: a custom template without arms
+  (legs only) is not asked for them;
+- a head, where no embedding was found: the top of the mesh narrower than its widest part (a box
+  or a ball has none);
+- solidity: the solid's volume against its convex hull's (a box or a ball fills its hull; a body
+  with limbs does not).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SUPPORT_SLAB = 0.08  # the lowest slab: this fraction of the solid's height
+SUPPORT_MIN = 0.05  # a support: at least this fraction of the slab's largest piece
+MAX_SUPPORTS = 2  # tuning humanoids: 2 (feet) or 1 (a hem); the tuning quadruped: 4
+MAX_LENGTH = 1.2  # depth / height; tuning humanoids ≤ 0.50, the tuning quadruped 2.1
+MIN_REACH = 0.08  # hand's sideways reach / height; tuning humanoids ≥ 0.20 (0.4× that)
+HEAD_SLAB = 0.12  # the top slab, as a fraction of the height
+MAX_HEAD_WIDTH = 0.5  # its width / the widest slab's; tuning humanoids ≤ 0.3, a box 1
+MAX_SOLIDITY = 0.8  # solid volume / convex hull volume; a box or a ball ≈ 1
+
+
+def supports(inside: np.ndarray) -> int:
+    """Separate pieces (seen from above) of the lowest SUPPORT_SLAB of a voxel solid (x, y, z)."""
+    import scipy.ndimage as ndi
+
+    rows = np.flatnonzero(inside.any(axis=(0, 2)))
+    if not len(rows):
+        return 0
+    depth = max(1, int(round(SUPPORT_SLAB * len(rows))))
+    slab = inside[:, rows[0]:rows[0] + depth, :].any(axis=1)
+    labels, n = ndi.label(slab)
+    if not n:
+        return 0
+    sizes = np.bincount(labels.ravel())[1:]
+    return int((sizes >= SUPPORT_MIN * sizes.max()).sum())
+
+
+def reach(names, positions: np.ndarray, height: float) -> float | None:
+    """The smaller sideways distance of the two hand tips from the chest, ÷ height (None without
+    the default template's arm joints)."""
+    need = ("chest", "left_hand_end", "right_hand_end")
+    if not all(n in names for n in need):
+        return None
+    x = {n: positions[list(names).index(n), 0] for n in need}
+    return min(abs(x["left_hand_end"] - x["chest"]), abs(x["right_hand_end"] - x["chest"])) / height
+
+
+def head_width(vertices: np.ndarray) -> float:
+    """Width (along X) of the top HEAD_SLAB of the mesh ÷ the width of its widest such slab."""
+    y = vertices[:, 1]
+    t = (y - y.min()) / max(np.ptp(y), 1e-12)
+    bands = np.minimum((t / HEAD_SLAB).astype(int), int(np.ceil(1 / HEAD_SLAB)) - 1)
+    lo = np.full(bands.max() + 1, np.inf)
+    hi = np.full(bands.max() + 1, -np.inf)
+    np.minimum.at(lo, bands, vertices[:, 0])
+    np.maximum.at(hi, bands, vertices[:, 0])
+    width = np.where(hi >= lo, hi - lo, 0.0)
+    return float(width[-1] / max(width.max(), 1e-12))
+
+
+def solidity(vertices: np.ndarray, inside: np.ndarray, spacing: float) -> float:
+    """Volume of the voxel solid ÷ volume of the vertices' convex hull."""
+    from scipy.spatial import ConvexHull
+
+    try:
+        hull = ConvexHull(vertices).volume
+    except Exception:  # flat or degenerate point sets have no hull volume
+        return 0.0
+    return float(inside.sum() * spacing**3 / max(hull, 1e-12))
+
+
+def refusal(vertices: np.ndarray, inside: np.ndarray, names, positions: np.ndarray,
+            embedded: bool = True, spacing: float | None = None,
+            orientation_doubt: bool = False) -> str | None:
+    """Why this upright mesh (normalised frame) is clearly not a humanoid, or None; embedded:
+    whether the search found an embedding (else the template was only fitted to the box);
+    spacing: the voxel size of `inside`; orientation_doubt: the file's frame was kept unsure."""
+    ext = np.ptp(vertices, axis=0)
+    height = max(float(ext[1]), 1e-12)
+    expected = "diffrig rigs two-legged characters with arms, standing upright"
+    n = supports(inside)
+    if n > MAX_SUPPORTS:
+        return (f"not a humanoid: it stands on {n} separate supports (a four-legged animal or "
+                f"furniture?); {expected}")
+    if ext[2] > MAX_LENGTH * height:
+        hint = (" (if it is a humanoid lying down, rerun with --fix-orientation)"
+                if orientation_doubt else "")
+        return (f"not a humanoid: it is {ext[2] / height:.1f}× longer front to back than tall "
+                f"(a four-legged animal?); {expected}{hint}")
+    if spacing is not None and solidity(vertices, inside, spacing) > MAX_SOLIDITY:
+        return f"not a humanoid: it is a convex blob (no limbs stand out of it); {expected}"
+    if not embedded and head_width(vertices) > MAX_HEAD_WIDTH:
+        return (f"not a humanoid: no skeleton embedding was found and nothing on top is narrower "
+                f"than the body (no head); {expected}")
+    r = reach(names, positions, height)
+    if r is not None and r < MIN_REACH:
+        return (f"not a humanoid: no arms were found (its hands would reach {100 * r:.0f} % of its "
+                f"height sideways); {expected}, or give a template without arms (--template)")
+    return None

@@ -1,0 +1,99 @@
+"""The rigging core on the shared characters of many sources: what must rig, what must be refused.
+
+The characters come from ../shared/data (benchmarks/corpus.py gives each its source and split);
+each test names the case it stands for (multi-part game models, long dresses, non-humanoids).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import diffrig
+from diffrig import discretize as disc_mod
+from diffrig.pipeline import RigError
+
+from conftest import shared_file
+
+DRESS = "meshes/dress_hair/q_women_formal/q_women_formal.obj"
+MULTIPART = "meshes/adult_tpose/q_men_beach/q_men_beach.obj"
+T_POSE = "meshes/adult_tpose/m2m_quaternius_male/m2m_quaternius_male.obj"
+
+
+def _joint(r, name):
+    return r.positions[r.skeleton.index(name)]
+
+
+def _sides_ok(r):
+    """Every left joint at +X of its right mirror (input frame is upright, facing +Z here)."""
+    for name in r.skeleton.names:
+        if name.startswith("left_"):
+            assert _joint(r, name)[0] > _joint(r, "right_" + name[5:])[0], name
+
+
+def test_multipart_solid_joins_its_parts():
+    """Legs pushed into shorts, eyes in a head: the faces inside the solid are not its boundary,
+    so the sphere graph is one piece (it was six, and the legs were lost)."""
+    m = diffrig.load_mesh(shared_file(MULTIPART))
+    assert m.report.n_components > 10
+    outer = disc_mod.outer_faces(np.asarray(m.vertices), np.asarray(m.faces), 0.9 / 128)
+    assert 0 < len(outer) < len(m.faces)
+    d = disc_mod.discretize(m.vertices, m.faces)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(d.centers)
+    a = sp.coo_matrix((np.ones(len(d.edges)), (d.edges[:, 0], d.edges[:, 1])), shape=(n, n))
+    assert connected_components(a, directed=False)[0] == 1
+    # and the graph reaches down to the feet
+    assert d.centers[:, 1].min() < m.vertices[:, 1].min() + 0.1 * m.height
+
+
+@pytest.mark.parametrize("relative", [MULTIPART, T_POSE])
+def test_multipart_t_pose_characters_rig_upright_with_limbs_apart(relative):
+    r = diffrig.rig(shared_file(relative), skin=None)
+    assert not r.diagnostics["doubts"], r.diagnostics["doubts"]
+    height = r.mesh.input_height
+    assert _joint(r, "head")[1] > _joint(r, "chest")[1] > _joint(r, "hips")[1]
+    assert _joint(r, "hips")[1] > _joint(r, "left_knee")[1] > _joint(r, "left_ankle")[1]
+    _sides_ok(r)
+    # T-pose: the hands reach out sideways, a third of the height or more
+    assert _joint(r, "left_hand_end")[0] - _joint(r, "chest")[0] > 0.3 * height
+
+
+def test_long_dress_rigs_with_its_doubt_not_refused():
+    """Legs joined by a dress down to the floor: no limb search succeeds, the template is fitted
+    to the mesh instead and the doubt is reported (Pinocchio needed the user's hint)."""
+    r = diffrig.rig(shared_file(DRESS), skin=None)
+    assert any("template was fitted" in d for d in r.diagnostics["doubts"])
+    assert np.isfinite(r.positions).all()
+    _sides_ok(r)
+    assert _joint(r, "head")[1] > _joint(r, "hips")[1] > _joint(r, "left_ankle")[1]
+
+
+@pytest.mark.parametrize("relative,why", [
+    ("meshes/nonhumanoid/m2m_fox/m2m_fox.obj", "separate supports"),
+    ("meshes/nonhumanoid/q_chair/q_chair.obj", "separate supports"),
+    ("meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs.obj", "no arms"),
+])
+def test_non_humanoids_are_refused_saying_what_was_expected(relative, why):
+    with pytest.raises(RigError) as info:
+        diffrig.rig(shared_file(relative), skin=None)
+    message = str(info.value)
+    assert why in message and "two-legged characters with arms" in message
+    assert "\n" not in message
+
+
+def test_armless_walker_rigs_with_a_legs_only_template():
+    """The refusal for missing arms holds for the default template only."""
+    sk = diffrig.humanoid()
+    keep = [i for i, n in enumerate(sk.names)
+            if not any(k in n for k in ("clavicle", "shoulder", "elbow", "wrist", "hand"))]
+    legs = diffrig.Skeleton.from_dict({
+        "joints": [{"name": sk.names[i],
+                    "parent": None if sk.parents[i] < 0 else sk.names[sk.parents[i]],
+                    "position": sk.positions[i].tolist()} for i in keep]})
+    r = diffrig.rig(shared_file("meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs.obj"),
+                    template=legs, skin=None)
+    assert _joint(r, "left_ankle")[1] < _joint(r, "hips")[1]
+    _sides_ok(r)
