@@ -2,7 +2,9 @@
 #
 #   make setup   create .venv (if missing) and install diffrig editable with its dev extra
 #   make demo    rig, skin and animate the bundled demo character into out/demo/character.glb
-#   make test    run the test suite (pytest; non-zero exit on any failure)
+#   make test    run the test suite (pytest; non-zero exit on any failure); without ../shared/data the
+#                tests run on the small corpus in tests/data/ and skip those that need more
+#   make wheel   build dist/diffrig-*.whl (the viewer and its three.js files inside; no npm at run time)
 #   make bench   run the benchmarks (rigging, skinning, retargeting, batch) and update README.md
 #   make clean   remove outputs and caches (keeps .venv; `make distclean` removes it too)
 #
@@ -18,10 +20,10 @@ DEMO_CLIP := src/diffrig/data/default_clip.bvh
 DEMO_OUT  := out/demo
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test bench clean distclean
+.PHONY: help setup demo test wheel bench clean distclean
 
 help:
-	@echo "targets: setup demo test bench clean distclean"
+	@echo "targets: setup demo test wheel bench clean distclean"
 
 # The interpreter of the virtualenv stands for "the venv exists". If creating it fails half-way,
 # drop the interpreter link so that the next run tries again instead of using a venv without pip.
@@ -56,6 +58,14 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# The wheel copies the viewer's page, scripts and the npm files they import (setup.py), so the npm
+# packages must be installed; built with the venv's pinned setuptools, offline.
+wheel: setup
+	@test -f viewer/node_modules/three/build/three.module.js || { echo "error: viewer/node_modules is missing (npm not found?); the wheel needs the viewer's three.js" >&2; exit 1; }
+	rm -rf dist
+	$(PY) -m pip wheel --no-deps --no-build-isolation --no-index -w dist .
+	@ls dist/*.whl
+
 bench: setup
 	$(PY) benchmarks/bench_rig.py --readme
 	$(PY) benchmarks/bench_skin.py --readme
@@ -63,7 +73,7 @@ bench: setup
 	$(PY) benchmarks/bench_batch.py
 
 clean:
-	rm -rf out build .pytest_cache .jax_cache test-artifacts src/*.egg-info
+	rm -rf out build dist .pytest_cache .jax_cache test-artifacts src/*.egg-info
 	find . -path ./$(VENV) -prune -o -type d -name __pycache__ -prune -exec rm -rf {} +
 
 distclean: clean

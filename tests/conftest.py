@@ -1,8 +1,13 @@
-"""Shared fixtures: where the shared test data lives, and rigs that are expensive enough to compute once.
+"""Shared fixtures: where the test data lives, and rigs that are expensive enough to compute once.
 
-The data is read from ``../shared/data`` relative to the repository root (never copied into the
-project). Without it the data-driven tests are skipped, except under CI (``CI=true``), where a missing
-data folder is a configuration error and fails the run instead of silently skipping most of it.
+Test data files are named by their path relative to ``../shared/data`` (the project's shared data,
+beside the repository, never copied in whole). A compact corpus of small files whose licenses allow it
+lives in ``tests/data/`` under the same paths (see its README.md): :func:`shared_file` takes a file from
+there when the corpus holds it, so that a clone without ``../shared`` still tests every stage. Tests
+that need anything else skip without the shared folder, except under CI (``CI=true``), where a missing
+data folder is a configuration error and fails the run instead of silently skipping most of it; a run
+that is known to have no shared data (``DIFFRIG_NO_SHARED_DATA=1``, the clone check in ``.ci/run``)
+skips those tests under CI too.
 """
 
 from __future__ import annotations
@@ -15,34 +20,59 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = REPO_ROOT / ".." / "shared" / "data"
+TEST_DATA = REPO_ROOT / "tests" / "data"
 
-# The small real mesh that the session-wide rig and most single-mesh tests use (~700 vertices).
+# The small real mesh that the session-wide rig and most single-mesh tests use (~700 vertices; in the
+# corpus, so these tests run on a clone too).
 SMALL_MESH = "meshes/lowpoly/human_male.obj"
 
 
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes")
+
+
 def _in_ci() -> bool:
-    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+    return _flag("CI")
+
+
+def _no_shared_data_expected() -> bool:
+    """True where the run is set up without ../shared/data on purpose (DIFFRIG_NO_SHARED_DATA=1)."""
+    return _flag("DIFFRIG_NO_SHARED_DATA")
+
+
+def _missing_data(message: str):
+    """Skip the calling test for missing shared data; fail it under CI unless that data is not expected."""
+    if _in_ci() and not _no_shared_data_expected():
+        pytest.fail(f"CI=true and {message}", pytrace=False)
+    pytest.skip(message)
 
 
 def shared_data_dir() -> Path:
     """The shared data folder; skips the calling test if it is missing (fails instead under CI=true)."""
     if not (SHARED_DATA / "README.md").is_file():
-        message = (f"../shared/data not found: expected the shared test data at {SHARED_DATA.resolve()} "
-                   "(relative to the repository root)")
-        if _in_ci():
-            pytest.fail(f"CI=true and {message}", pytrace=False)
-        pytest.skip(message)
+        _missing_data(f"../shared/data not found: expected the shared test data at {SHARED_DATA.resolve()} "
+                      "(relative to the repository root)")
     return SHARED_DATA
 
 
+def corpus_file(relative: str) -> Path | None:
+    """The in-repository copy of a test data file (tests/data/RELATIVE), or None where there is none."""
+    parts = Path(relative).parts
+    if not parts or Path(relative).is_absolute() or ".." in parts:
+        return None
+    path = TEST_DATA / relative
+    return path if path.is_file() else None
+
+
 def shared_file(relative: str) -> Path:
-    """A file under the shared data folder; skips (or fails under CI) if it is missing."""
+    """A test data file by its path under ../shared/data: the corpus copy in tests/data/ when there is
+    one (the same bytes), else the shared folder's; skips (or fails under CI) if neither has it."""
+    local = corpus_file(relative)
+    if local is not None:
+        return local
     path = shared_data_dir() / relative
     if not path.is_file():
-        message = f"../shared/data not found: {relative} is missing from {SHARED_DATA.resolve()}"
-        if _in_ci():
-            pytest.fail(f"CI=true and {message}", pytrace=False)
-        pytest.skip(message)
+        _missing_data(f"../shared/data not found: {relative} is missing from {SHARED_DATA.resolve()}")
     return path
 
 

@@ -4,8 +4,9 @@ One server (on a free port, a temporary --workdir, --max-upload-mb 1) and one pa
 module, in order: a mesh uploaded through the page's file input is rigged (progress shown, model listed
 and drawn), a BVH clip uploaded the same way is retargeted onto it and plays; bad files give errors in
 the page while the server keeps serving; oversized uploads get 413; upload names cannot escape the work
-folder. Screenshots go to test-artifacts/serve/. Skipped (failing under CI=true) when chromium,
-Playwright, the viewer's npm packages or ../shared/data are missing.
+folder; a clip sent at once after a mesh goes onto that new model once it is rigged. Screenshots go to
+test-artifacts/serve/. The meshes and clips are in the in-repository corpus (tests/data/). Skipped
+(failing under CI=true) when chromium, Playwright or the viewer's npm packages are missing.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from test_viewer import browser  # noqa: F401  (a fixture shared with the viewer
 ARTIFACTS = REPO_ROOT / "test-artifacts" / "serve"
 MESH = "meshes/lowpoly/human_male.obj"
 CLIP = "bvh/cmu_jumping_jacks.bvh"
+MESH2 = "meshes/lowpoly/human_female.obj"
 RIG_STEPS = ("load", "discretize", "embed", "refine", "skin", "write")
 LIMIT_MB = 1
 
@@ -113,7 +115,7 @@ def _stop(proc) -> None:
 
 @pytest.fixture(scope="module")
 def inputs():
-    return {"mesh": shared_file(MESH), "clip": shared_file(CLIP)}
+    return {"mesh": shared_file(MESH), "clip": shared_file(CLIP), "mesh2": shared_file(MESH2)}
 
 
 @pytest.fixture(scope="module")
@@ -389,6 +391,129 @@ def test_a_work_folder_used_again_lists_its_models(app, tmp_path):
         assert status == 200 and glb == (app["workdir"] / "models" / entry["id"] / "character.glb").read_bytes()
     finally:
         _stop(proc)
+
+
+def _wait_job(base: str, job_id: str, timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        state = _json(f"{base}/api/jobs/{job_id}")[1]
+        if state["status"] in ("done", "error"):
+            return state
+        time.sleep(0.1)
+    pytest.fail(f"job {job_id} did not end in {timeout} s: {state}")
+
+
+def test_a_clip_sent_while_its_mesh_is_rigged_plays_on_the_new_model(app, page, inputs):
+    """The impatient user: a mesh, and at once a clip. The clip waits for the new model (not the one on
+    screen), is retargeted onto it once it is rigged, and plays there; the panel says where it went."""
+    v = page
+    assert v.hook("current") == "human_male", "needs the model rigged and animated above"
+    if v.page.locator("#errors").is_visible():
+        v.page.locator("#errors-close").click()  # the errors of earlier tests
+    assert v.hook("errors") == []
+    male_version = {m["name"]: m for m in _json(app["base"] + "/api/models")[1]["models"]}["human_male"]["version"]
+    # Record what the panel's clip log and the job box show while it happens.
+    v.page.evaluate("""() => {
+        window.__clipTexts = [];
+        const log = document.getElementById('clip-log'), box = document.getElementById('jobs');
+        const note = () => window.__clipTexts.push([log.innerText, box.hidden ? '' : box.innerText]);
+        for (const el of [log, box]) {
+            new MutationObserver(note).observe(el, { subtree: true, childList: true, characterData: true, attributes: true });
+        }
+    }""")
+    v.page.set_input_files("#mesh-input", str(inputs["mesh2"]))
+    v.page.set_input_files("#clip-input", str(inputs["clip"]))  # the clip human_male has: a second copy
+    v.wait("v.app.jobs.some((j) => j.kind === 'clip' && (j.status === 'queued' || j.status === 'running'))", timeout=30)
+    v.shot("5-clip-waits-for-its-model")
+    v.wait("v.current === 'human_female' && v.clipNames.includes('cmu_jumping_jacks')", timeout=240)
+    assert v.hook("clip") == "cmu_jumping_jacks" and v.hook("playing") is True
+    models = v.hook("models")
+    assert len(models) == 3 and models[0] == "human_male" and models[-1] == "human_female", models
+    v.wait("v.time > 0.1")
+    t1, m1 = v.hook("time"), v.hook("boneMatrices()")
+    v.wait(f"v.time > {t1} + 0.3 || v.time < {t1}")
+    m2 = v.hook("boneMatrices()")
+    assert max(np.abs(np.subtract(m1[k], m2[k])).max() for k in m1) > 1e-3, "no bone moved while playing"
+    # The clip went onto the new model only; the model that was on screen kept its clips.
+    jobs = v.hook("app")["jobs"]
+    rig = next(j for j in jobs if j["kind"] == "rig" and j["file"] == "human_female.obj")
+    clip = jobs[-1]
+    assert clip["kind"] == "clip" and clip["status"] == "done", clip
+    (target,) = clip["targets"]
+    assert target["name"] == "human_female" and target["after"] == rig["id"], clip
+    assert [m["name"] for m in clip["models"]] == ["human_female"]
+    listed = {m["name"]: m for m in _json(app["base"] + "/api/models")[1]["models"]}
+    assert listed["human_female"]["clips"] == ["cmu_jumping_jacks"] and listed["human_female"]["id"] == target["id"]
+    assert listed["human_male"]["clips"] == ["cmu_jumping_jacks"] and listed["human_male"]["version"] == male_version
+    # While the mesh was rigged, the page said the clip waits for it; then where it went.
+    texts = v.page.evaluate("() => window.__clipTexts")
+    waiting = "cmu_jumping_jacks.bvh → human_female: waiting for human_female.obj"
+    assert any(log.strip().splitlines()[-1:] == [waiting] for log, _ in texts), texts
+    assert any("retargeting cmu_jumping_jacks.bvh onto human_female: waiting for human_female.obj" in box
+               for _, box in texts), texts
+    v.wait("v.app.clipLog.at(-1) === 'cmu_jumping_jacks → human_female'")
+    shown_log = v.page.locator("#clip-log").inner_text().strip().splitlines()
+    assert shown_log[0] == "cmu_jumping_jacks → human_male", shown_log  # the clip added above, and where
+    assert shown_log[-1] == "cmu_jumping_jacks → human_female", shown_log
+    v.hook("set('showInfo', false)")
+    assert nonbackground(v.shot("6-clip-on-the-new-model"), v.box(inner=0.5)) > 0.15
+    assert v.hook("errors") == [] and v.page.locator("#errors").is_hidden() and v.page_errors == []
+
+
+def test_a_clip_for_a_model_being_rigged_fails_with_its_rig(tmp_path, inputs):
+    """In order: a clip bound to a rig job (model=job:ID) waits for it; when that rig fails, the clip
+    job fails saying so (never put onto another model, never dropped silently)."""
+    import threading
+
+    from diffrig.server import App, Job, safe_stem
+
+    app = App(tmp_path / "work")
+    gate = threading.Event()
+    blocker = Job("clip", "first.bvh", ["read"], None)  # holds the worker until the jobs below are queued
+    blocker.run = lambda job: gate.wait(30)
+    app._submit(blocker)
+
+    def upload(name: str, data: bytes):
+        tmp, fh = app.incoming()
+        with fh:
+            fh.write(data)
+        return (tmp, *safe_stem(name))
+
+    try:
+        rig = app.submit_rig(*upload("flat.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"))
+        (model_id,) = app.resolve_models(f"job:{rig['id']}")
+        assert model_id.startswith("flat-") and app.model_dir(model_id) is None  # not rigged yet
+        assert app.resolve_models("all") == [model_id]  # a model being rigged counts for "all models"
+        with pytest.raises(LookupError, match="no such rig job"):
+            app.resolve_models("job:0123456789ab")
+        clip = app.submit_clip(*upload("jacks.bvh", inputs["clip"].read_bytes()), [model_id])
+        assert clip["targets"] == [{"id": model_id, "name": "flat", "after": rig["id"]}]
+        assert clip["steps"] == ["read", "retarget onto flat"] and clip["status"] == "queued"
+        gate.set()
+        for _ in range(600):
+            if app.job(clip["id"])["status"] in ("done", "error"):
+                break
+            time.sleep(0.1)
+        assert app.job(rig["id"])["status"] == "error"
+        state = app.job(clip["id"])
+        assert state["status"] == "error" and state["error"] == "jacks.bvh: not added: flat.obj could not be rigged"
+        assert state["models"] == [] and app.models() == []
+        with pytest.raises(LookupError, match="flat.obj could not be rigged"):
+            app.resolve_models(f"job:{rig['id']}")
+    finally:
+        gate.set()
+        app.close()
+
+
+def test_clip_upload_for_a_failed_or_unknown_rig_job_is_refused(app):
+    base = app["base"]
+    status, answer = _json(f"{base}/api/upload/bvh?name=x.bvh&model=job:0123456789ab", b"HIERARCHY\n")
+    assert status == 404 and "no such rig job" in answer["error"]
+    status, answer = _json(f"{base}/api/upload/mesh?name=two.obj", b"v 0 0 0\nv 1 0 0\n")
+    assert status == 202
+    assert _wait_job(base, answer["job"]["id"])["status"] == "error"
+    status, answer = _json(f"{base}/api/upload/bvh?name=x.bvh&model=job:{answer['job']['id']}", b"HIERARCHY\n")
+    assert status == 409 and answer["error"] == "two.obj could not be rigged, so there is no model for the clip"
 
 
 def test_sniff_and_safe_names(tmp_path, inputs):

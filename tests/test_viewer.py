@@ -484,6 +484,26 @@ def test_server_needs_the_viewer_assets(tmp_path):
     assert "\n" not in str(err.value)
 
 
+def test_server_finds_the_packaged_viewer_first(tmp_path, monkeypatch):
+    """A wheel's copy (diffrig/viewer/) is used where there is one, else the checkout's viewer/."""
+    from diffrig import server
+
+    packaged, checkout = tmp_path / "package" / "viewer", tmp_path / "checkout" / "viewer"
+    monkeypatch.setattr(server, "PACKAGED_VIEWER_DIR", packaged)
+    monkeypatch.setattr(server, "CHECKOUT_VIEWER_DIR", checkout)
+    assert server.default_viewer_dir() == checkout
+    with pytest.raises(server.ViewerError, match="viewer not found") as err:
+        server.check_viewer_assets()
+    assert str(packaged / "index.html") in str(err.value) and str(checkout / "index.html") in str(err.value)
+    for folder in (checkout, packaged):
+        (folder / "node_modules" / "three" / "build").mkdir(parents=True)
+        (folder / "index.html").write_text("<!doctype html>")
+        (folder / "node_modules" / "three" / "build" / "three.module.js").write_text("")
+    assert server.default_viewer_dir() == packaged and server.check_viewer_assets() == packaged
+    (packaged / "index.html").unlink()
+    assert server.check_viewer_assets() == checkout
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

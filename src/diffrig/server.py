@@ -7,7 +7,8 @@
 Standard library only (``http.server``). It binds to 127.0.0.1 unless told otherwise and serves:
 
 - ``GET /`` and the viewer's static files (``index.html``, ``src/*.js``, ``node_modules/...``), read
-  from the repository's ``viewer/`` folder, never outside it;
+  from the viewer folder, never outside it: the copy inside the installed package (a wheel,
+  ``diffrig/viewer/``, made by ``setup.py``) or else the checkout's ``viewer/`` (an editable install);
 - ``GET /files/<name>``: a file registered with :meth:`ViewerServer.add_file` (nothing else on disk);
 - ``GET /api/models``: JSON ``{"models": [{"name", "url"}, ...]}`` of the registered files;
 - ``GET /api/config``: ``{"app": false}`` (the page shows its upload controls only where this says true).
@@ -20,12 +21,18 @@ endpoints to those tables: POST a mesh to rig and skin it in a background job, P
 retarget it onto rigged models; the page polls the job and loads the result::
 
     POST /api/upload/mesh?name=FILE.obj[&fix_orientation=1]   body: the file's bytes → 202 {"job": {...}}
-    POST /api/upload/bvh?name=CLIP.bvh&model=ID|all           body: the file's bytes → 202 {"job": {...}}
+    POST /api/upload/bvh?name=CLIP.bvh&model=ID|job:RIGJOB|all   body: the file's bytes → 202 {"job": {...}}
     GET  /api/jobs, /api/jobs/<id>       {"id", "kind", "file", "status": queued|running|done|error,
-                                          "stage", "step", "steps", "error", "models", "clips", ...}
+                                          "stage", "step", "steps", "error", "models", "clips",
+                                          "targets", ...}
     GET  /api/models                     + {"id", "clips", "version"} for the rigged models
     GET  /api/config                     {"app": true, "max_upload_bytes", "mesh_types", "clip_types"}
     GET  /models/<id>/character.glb      (also rig.json, weights.npz) from WORKDIR/models/<id>/
+
+A clip may be sent before its model exists: ``model=job:RIGJOB`` names the model that a queued or
+running rig job will make (``all`` takes those in too). Jobs run one at a time in order, so the clip
+job runs once that model is ready; a clip job says which models it is for in ``targets``
+(``[{"id", "name", "after"}]``, ``after`` being the rig job still to finish, or null).
 
 Uploads are bounded (a ``Content-Length`` over the limit is answered 413 and none of the body is
 stored; no length: 411), streamed in 1 MiB pieces to a temporary file inside WORKDIR/uploads/, checked by extension and by content, and stored under a
@@ -55,7 +62,15 @@ from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
+# The viewer a wheel carries (setup.py copies it in), and the checkout's, used by an editable install.
+PACKAGED_VIEWER_DIR = Path(__file__).resolve().parent / "viewer"
+CHECKOUT_VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
+
+
+def default_viewer_dir() -> Path:
+    """The packaged viewer where the install has one, else the checkout's viewer/ folder."""
+    return PACKAGED_VIEWER_DIR if (PACKAGED_VIEWER_DIR / "index.html").is_file() else CHECKOUT_VIEWER_DIR
+
 
 _CONTENT_TYPES = {
     ".html": "text/html; charset=utf-8",
@@ -77,10 +92,16 @@ class ViewerError(ValueError):
     """A user-facing problem (missing viewer assets, a file that cannot be served); one-line message."""
 
 
-def check_viewer_assets(viewer_dir: Path = VIEWER_DIR) -> Path:
-    """The viewer folder, after checking that its page and npm packages are there."""
+def check_viewer_assets(viewer_dir: Path | None = None) -> Path:
+    """The viewer folder (default: :func:`default_viewer_dir`), after checking that its page and npm
+    packages are there."""
+    if viewer_dir is None:
+        viewer_dir = default_viewer_dir()
+        if not (viewer_dir / "index.html").is_file():
+            raise ViewerError(f"viewer not found: expected {PACKAGED_VIEWER_DIR / 'index.html'} (installed from "
+                              f"a wheel) or {CHECKOUT_VIEWER_DIR / 'index.html'} (a checkout)")
     if not (viewer_dir / "index.html").is_file():
-        raise ViewerError(f"viewer not found: expected {viewer_dir / 'index.html'} (run from a diffrig checkout)")
+        raise ViewerError(f"viewer not found: expected {viewer_dir / 'index.html'}")
     if not (viewer_dir / "node_modules" / "three" / "build" / "three.module.js").is_file():
         raise ViewerError(f"viewer packages missing: {viewer_dir / 'node_modules'} has no three.js "
                           "(run `make setup` or `npm ci --prefix viewer`)")
@@ -237,7 +258,7 @@ class ViewerServer(ThreadingHTTPServer):
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, viewer_dir: Path | None = None,
                  handler=ViewerHandler, verbose: bool = False):
-        self.viewer_dir = check_viewer_assets(Path(viewer_dir) if viewer_dir else VIEWER_DIR)
+        self.viewer_dir = check_viewer_assets(Path(viewer_dir) if viewer_dir else None)
         self.verbose = verbose
         self._files: dict[str, Path] = {}
         self._lock = threading.Lock()
@@ -420,14 +441,18 @@ def _megabytes(n: int) -> str:
 
 class Job:
     """One background job: ``kind`` "rig" (a mesh upload) or "clip" (a BVH upload). State lives in the
-    App and is read with :meth:`App.job`; ``step`` of ``steps`` and ``stage`` say how far it got."""
+    App and is read with :meth:`App.job`; ``step`` of ``steps`` and ``stage`` say how far it got. A rig
+    job knows the id of the model it makes (``model_id``); a clip job the models it is for (``targets``)."""
 
-    def __init__(self, kind: str, file: str, steps: list[str], run):
+    def __init__(self, kind: str, file: str, steps: list[str], run, model_name: str | None = None):
         self.id = secrets.token_hex(6)
         self.kind = kind
         self.file = file
         self.steps = steps
         self.run = run
+        self.model_name = model_name
+        self.model_id = f"{model_name}-{self.id[:6]}" if model_name else None
+        self.targets: list[dict] = []
         self.status = "queued"
         self.stage = "queued"
         self.step = 0
@@ -443,6 +468,7 @@ class Job:
         return {"id": self.id, "kind": self.kind, "file": self.file, "status": self.status,
                 "stage": self.stage, "step": self.step, "steps": list(self.steps), "error": self.error,
                 "models": list(self.models), "clips": list(self.clips),
+                "targets": [dict(t) for t in self.targets],
                 "seconds": round(end - self.started, 3) if self.started else None}
 
 
@@ -496,16 +522,33 @@ class App:
         with self._lock:
             return self.models_dir / model_id if model_id in self._models else None
 
+    def _coming(self) -> list[Job]:
+        """The rig jobs still queued or running (their models are on the way); call with the lock held."""
+        return [j for j in self._jobs.values()
+                if j.kind == "rig" and j.model_id and j.status in ("queued", "running")]
+
     def resolve_models(self, which: str) -> list[str]:
-        """Model ids for a clip upload's ``model`` parameter: an id, or "all". ValueError otherwise."""
+        """Model ids for a clip upload's ``model`` parameter: a model id; ``job:RIGJOB``, the model that
+        rig job makes (once it is done); or "all", every model rigged or being rigged. LookupError
+        (its message says why) for anything else."""
         with self._lock:
             ids = list(self._models)
+            coming = [j.model_id for j in self._coming()]
+            rig_job = self._jobs.get(which[4:]) if which.startswith("job:") else None
+            rig_state = (rig_job.status, rig_job.file, rig_job.model_id) if rig_job and rig_job.kind == "rig" else None
         if which == "all":
-            if not ids:
+            if not ids and not coming:
                 raise LookupError("no rigged model yet: upload a mesh first")
-            return ids
+            return ids + coming
+        if which.startswith("job:"):
+            if rig_state is None:
+                raise LookupError(f"no such rig job: {which[4:]!r}")
+            status, file, model_id = rig_state
+            if status == "error":
+                raise LookupError(f"{file} could not be rigged, so there is no model for the clip")
+            return [model_id]
         if which not in ids:
-            raise LookupError(f"no such model: {which!r}" if which else "which model? (model=ID or model=all)")
+            raise LookupError(f"no such model: {which!r}" if which else "which model? (model=ID, job:RIGJOB or all)")
         return [which]
 
     # -- jobs ----------------------------------------------------------------------------------------------
@@ -558,7 +601,7 @@ class App:
     def submit_rig(self, tmp: Path, stem: str, ext: str, fix_orientation: bool = False) -> dict:
         """Queue rigging + skinning of an uploaded mesh (a temporary file from :meth:`incoming`)."""
         display = stem + ext
-        job = Job("rig", display, list(RIG_STEPS), None)
+        job = Job("rig", display, list(RIG_STEPS), None, model_name=stem)
         upload = self._store(job, tmp, stem, ext)
 
         def run(job: Job) -> None:
@@ -570,7 +613,7 @@ class App:
 
             result = rig(str(upload), skin="heat", fix_orientation=fix_orientation, progress=progress)
             self._update(job, stage="write", step=len(RIG_STEPS))
-            model_id = f"{stem}-{job.id[:6]}"
+            model_id = job.model_id
             outdir = self.models_dir / model_id
             try:
                 write_outputs(result, outdir)
@@ -587,11 +630,21 @@ class App:
         return self._submit(job)
 
     def submit_clip(self, tmp: Path, stem: str, ext: str, model_ids: list[str], in_place: bool = False) -> dict:
-        """Queue retargeting of an uploaded BVH clip onto the given models (adds one animation each)."""
+        """Queue retargeting of an uploaded BVH clip onto the given models (adds one animation each):
+        rigged ones, or ones that a queued or running rig job makes (the jobs run in order, so that
+        rig job is over when this one starts)."""
         display = stem + ext
         with self._lock:
-            names = [self._models[m]["name"] for m in model_ids if m in self._models]
-        job = Job("clip", display, ["read"] + [f"retarget onto {n}" for n in names], None)
+            # a model not rigged yet is named by its rig job (which may also have failed meanwhile)
+            rig_jobs = {j.model_id: j for j in self._jobs.values() if j.kind == "rig"}
+            targets = []
+            for m in model_ids:
+                if m in self._models:
+                    targets.append({"id": m, "name": self._models[m]["name"], "after": None})
+                elif m in rig_jobs:
+                    targets.append({"id": m, "name": rig_jobs[m].model_name, "after": rig_jobs[m].id})
+        job = Job("clip", display, ["read"] + [f"retarget onto {t['name']}" for t in targets], None)
+        job.targets = targets
         upload = self._store(job, tmp, stem, ext)
 
         def run(job: Job) -> None:
@@ -600,10 +653,15 @@ class App:
 
             self._update(job, stage="read", step=1)
             read_bvh(upload)  # a bad clip fails here, before any model is touched
-            for k, model_id in enumerate(model_ids):
+            missing = []
+            for k, target in enumerate(targets):
+                model_id = target["id"]
                 with self._lock:
                     entry = self._models.get(model_id)
-                if entry is None:
+                    rig_job = self._jobs.get(target["after"]) if target["after"] else None
+                if entry is None:  # its rig job failed (or the model is gone): say so, never skip silently
+                    missing.append(f"{rig_job.file} could not be rigged" if rig_job and rig_job.status == "error"
+                                   else f"model {target['name']} is gone")
                     continue
                 self._update(job, stage=f"retarget onto {entry['name']}", step=k + 2)
                 try:
@@ -619,6 +677,8 @@ class App:
                     for r in report:
                         if r["animation"] not in job.clips:
                             job.clips.append(r["animation"])
+            if missing and not job.models:
+                raise ValueError(f"{display}: not added: {'; '.join(missing)}")
 
         job.run = lambda j: self._guarded(j, run, upload, display)
         return self._submit(job)

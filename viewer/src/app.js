@@ -5,6 +5,11 @@
 // Every upload becomes a server job; the page polls it (api/jobs/<id>), shows its stage in the job
 // box, and on success loads the new model (or reloads the models that got a clip and plays it).
 // Failures (refused uploads, failed jobs, a lost server) go to the viewer's error box.
+//
+// A clip sent while the newest mesh is still being rigged is for that mesh's model: it is sent as
+// model=job:<rig job>, and the server retargets it once the model is ready (its jobs run in order).
+// The page shows results in the order the jobs were started, and lists each clip with the model(s)
+// it went to in the panel's clip log.
 
 const POLL_MS = 250;
 const MESH_TYPES = ['.obj', '.ply', '.off', '.stl', '.glb'];
@@ -34,6 +39,9 @@ export class LocalApp {
     this.jobList = jobList;
     this.meshInput = meshInput;
     this.clipInput = clipInput;
+    this.clipLog = null; // the panel's list of clips and their models (built with the panel)
+    this.newestMesh = null; // {file, job: Promise of the upload's job (null: refused), pending}
+    this.turn = Promise.resolve(); // resolves once the last followed job's result is shown
     meshInput.addEventListener('change', () => {
       const files = [...meshInput.files];
       meshInput.value = '';
@@ -70,6 +78,10 @@ export class LocalApp {
     controllers.fixOrientation = folder.add(this.options, 'fixOrientation').name('fix orientation');
     folder.add(actions, 'addClip').name('add BVH clip…');
     controllers.clipTarget = folder.add(this.options, 'clipTarget', [SHOWN, ALL]).name('clips onto');
+    this.clipLog = document.createElement('ul');
+    this.clipLog.id = 'clip-log';
+    this.clipLog.hidden = true;
+    folder.$children.append(this.clipLog);
     // First in the panel: here it is what the page is for.
     gui.$children.insertBefore(folder.domElement, gui.$children.firstChild);
     return folder;
@@ -151,8 +163,14 @@ export class LocalApp {
       return null;
     }
     const params = this.options.fixOrientation ? { fix_orientation: '1' } : {};
-    const job = await this.post('api/upload/mesh', file, params);
-    return job ? this.follow(job) : null;
+    const upload = { file: file.name, job: this.post('api/upload/mesh', file, params), pending: true };
+    this.newestMesh = upload;
+    try {
+      const job = await upload.job;
+      return job ? await this.follow(job) : null;
+    } finally {
+      upload.pending = false; // shown, failed or refused: clips go onto the shown model again
+    }
   }
 
   async uploadClips(files) {
@@ -168,16 +186,30 @@ export class LocalApp {
     }
     let model = 'all';
     if (this.options.clipTarget === SHOWN) {
-      const shown = this.viewer.current;
-      if (!shown || !shown.serverId) {
-        this.viewer.reportError(`${file.name}: the shown model was not rigged by this server `
-          + "(rig a mesh first, or set 'clips onto' to all models)");
-        return null;
-      }
-      model = shown.serverId;
+      model = await this.shownTarget(file);
+      if (!model) return null;
     }
     const job = await this.post('api/upload/bvh', file, { model });
     return job ? this.follow(job) : null;
+  }
+
+  // What "the shown model" means for a clip: the model of a mesh uploaded and not shown yet (the one
+  // the user is waiting for: job:<its rig job>), else the model on screen. Null (reported) if none.
+  async shownTarget(file) {
+    const newest = this.newestMesh;
+    if (newest && newest.pending) {
+      const job = await newest.job;
+      if (job) return `job:${job.id}`;
+      this.viewer.reportError(`${file.name}: not added: the upload of ${newest.file} failed`);
+      return null;
+    }
+    const shown = this.viewer.current;
+    if (!shown || !shown.serverId) {
+      this.viewer.reportError(`${file.name}: the shown model was not rigged by this server `
+        + "(rig a mesh first, or set 'clips onto' to all models)");
+      return null;
+    }
+    return shown.serverId;
   }
 
   // -- jobs ---------------------------------------------------------------------------------------------
@@ -190,15 +222,28 @@ export class LocalApp {
     }
     Object.assign(rec, {
       status: job.status, stage: job.stage, step: job.step, steps: job.steps, error: job.error,
-      models: job.models, clips: job.clips, seconds: job.seconds,
+      models: job.models, clips: job.clips, targets: job.targets || [], seconds: job.seconds,
     });
     if (job.status === 'running' && !rec.stagesSeen.includes(job.stage)) rec.stagesSeen.push(job.stage);
     this.renderJobs();
     return rec;
   }
 
-  // Poll the job until it ends, then show what it made. Resolves with the page's record of it.
+  // Poll the job until it ends, then show what it made, after the jobs started before it have shown
+  // theirs (a clip for a model being rigged is applied once that model is on the page). Resolves with
+  // the page's record of the job.
   async follow(job) {
+    const previous = this.turn;
+    let myTurnDone;
+    this.turn = new Promise((resolve) => { myTurnDone = resolve; });
+    try {
+      return await this.poll(job, previous);
+    } finally {
+      myTurnDone();
+    }
+  }
+
+  async poll(job, previous) {
     let rec = this.record(job);
     let failures = 0;
     while (rec.status === 'queued' || rec.status === 'running') {
@@ -216,6 +261,7 @@ export class LocalApp {
         }
       }
     }
+    await previous;
     if (rec.status === 'error') {
       this.viewer.reportError(rec.error || `${rec.file}: failed`);
     } else if (rec.kind === 'rig') {
@@ -254,8 +300,50 @@ export class LocalApp {
     return this.jobs.some((j) => !j.finished);
   }
 
+  // The rig job (started from this page) that a clip job waits for, if it has not ended yet.
+  awaitedRig(rec) {
+    for (const target of rec.targets || []) {
+      const rig = target.after && this.jobs.find((j) => j.id === target.after);
+      if (rig && (rig.status === 'queued' || rig.status === 'running')) return rig;
+    }
+    return null;
+  }
+
+  // One line per clip job: the clip, the model(s) it is for or went to, and how far it got.
+  clipLogLines() {
+    const lines = [];
+    for (const rec of this.jobs) {
+      if (rec.kind !== 'clip') continue;
+      const names = (rec.targets || []).map((t) => t.name).join(', ') || '?';
+      let text;
+      if (rec.status === 'done') {
+        text = `${rec.clips.join(', ') || rec.file} → ${rec.models.map((m) => m.name).join(', ')}`;
+      } else if (rec.status === 'error') {
+        text = `${rec.file} → ${names}: not added`;
+      } else {
+        const rig = this.awaitedRig(rec);
+        text = `${rec.file} → ${names}: ${rig ? `waiting for ${rig.file}` : rec.status === 'queued' ? 'queued' : 'retargeting'}`;
+      }
+      lines.push([text, rec.status]);
+    }
+    return lines;
+  }
+
+  renderClipLog() {
+    if (!this.clipLog) return;
+    const lines = this.clipLogLines();
+    this.clipLog.replaceChildren(...lines.map(([text, status]) => {
+      const li = document.createElement('li');
+      li.className = `clip-${status}`;
+      li.textContent = text;
+      return li;
+    }));
+    this.clipLog.hidden = lines.length === 0;
+  }
+
   // The job box: one line per job that is running, queued or just ended.
   renderJobs() {
+    this.renderClipLog();
     const now = performance.now();
     const lines = [];
     for (const rec of this.jobs) {
@@ -264,12 +352,17 @@ export class LocalApp {
         if (now - rec.endedAt > 2400 || rec.status === 'error') continue;
       }
       const verb = rec.kind === 'rig' ? 'rigging' : 'retargeting';
+      const onto = rec.kind === 'clip' && rec.targets && rec.targets.length
+        ? ` onto ${rec.targets.map((t) => t.name).join(', ')}` : '';
       let text;
-      if (rec.status === 'queued') text = `${verb} ${rec.file}: queued`;
-      else if (rec.status === 'running') text = `${verb} ${rec.file}: ${rec.stage} (${rec.step}/${rec.steps.length})`;
+      if (rec.status === 'queued') {
+        const rig = rec.kind === 'clip' ? this.awaitedRig(rec) : null;
+        text = `${verb} ${rec.file}${onto}: ${rig ? `waiting for ${rig.file}` : 'queued'}`;
+      } else if (rec.status === 'running') text = `${verb} ${rec.file}: ${rec.stage} (${rec.step}/${rec.steps.length})`;
       else if (rec.status === 'done') {
         const secs = rec.seconds != null ? ` in ${rec.seconds.toFixed(1)} s` : '';
-        text = rec.kind === 'rig' ? `${rec.file} rigged${secs}` : `${rec.clips.join(', ') || rec.file} added${secs}`;
+        const models = rec.kind === 'clip' && rec.models.length ? ` to ${rec.models.map((m) => m.name).join(', ')}` : '';
+        text = rec.kind === 'rig' ? `${rec.file} rigged${secs}` : `${rec.clips.join(', ') || rec.file} added${models}${secs}`;
       } else continue;
       const fraction = rec.status === 'done' ? 1 : rec.steps && rec.steps.length ? Math.max(0, rec.step - 0.5) / rec.steps.length : 0;
       lines.push([text, fraction, rec.status]);
@@ -296,6 +389,7 @@ export class LocalApp {
       config: this.config,
       options: { ...this.options },
       jobs: this.jobs.map((j) => ({ ...j, stagesSeen: [...j.stagesSeen] })),
+      clipLog: this.clipLogLines().map(([text]) => text),
       modelIds: Object.fromEntries(this.viewer.models.filter((m) => m.serverId).map((m) => [m.name, m.serverId])),
     };
   }

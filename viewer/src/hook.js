@@ -30,8 +30,9 @@ export function installHook(viewer, controllers, ready, app = null) {
     get rootBone() { return viewer.current && viewer.current.rootBone ? viewer.current.rootBone.name : null; },
     get extras() { return viewer.current ? viewer.current.extras : null; },
     // The local app (diffrig serve): {enabled, busy, config, options, jobs: [{id, kind, file, status,
-    // stage, step, steps, stagesSeen, error, models, clips, seconds, finished}], modelIds: {name: id}}.
-    get app() { return app ? app.state() : { enabled: false, busy: false, jobs: [], modelIds: {} }; },
+    // stage, step, steps, stagesSeen, error, models, clips, targets, seconds, finished}], clipLog:
+    // [the panel's clip log lines], modelIds: {name: id}}.
+    get app() { return app ? app.state() : { enabled: false, busy: false, jobs: [], clipLog: [], modelIds: {} }; },
     get serverId() { return viewer.current && viewer.current.serverId ? viewer.current.serverId : null; },
     state() { return { ...viewer.state }; },
     // Toggles and sliders by state key: showMesh, showSkeleton, floorHeight, lockHips, speed, time,
