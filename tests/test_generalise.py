@@ -97,3 +97,23 @@ def test_armless_walker_rigs_with_a_legs_only_template():
                     template=legs, skin=None)
     assert _joint(r, "left_ankle")[1] < _joint(r, "hips")[1]
     _sides_ok(r)
+
+
+def test_rigid_parts_a_hair_apart_are_bridged():
+    """A robot whose legs are separate pieces below its body: the pieces are joined to the body
+    so the legs are found and reach the floor (without the bridge they were dropped)."""
+    m = diffrig.load_mesh(shared_file("meshes/robot/q_mech_mike/q_mech_mike.obj"))
+    r = diffrig.rig(m, skin=None)
+    lowest = float(m.vertices[:, 1].min())
+    for side in ("left", "right"):
+        toe = m.from_input(_joint(r, f"{side}_toe_end")[None])[0]
+        assert toe[1] < lowest + 0.3 * m.height, side
+    _sides_ok(r)
+
+
+def test_bridge_joins_near_parts_only():
+    """Two spheres a small gap apart are joined; a third far away is not."""
+    centers = np.array([[0.0, 0, 0], [0.1 + 0.5 * disc_mod.BRIDGE_GAP, 0, 0], [0.6, 0, 0]])
+    radii = np.array([0.05, 0.05, 0.05])
+    edges = disc_mod.bridge_parts(centers, radii, np.zeros((0, 2), int))
+    assert edges.tolist() == [[0, 1]]

@@ -375,6 +375,49 @@ def sphere_graph(centers: np.ndarray, radii: np.ndarray, grid: Grid, n_samples: 
     return e[ok]
 
 
+BRIDGE_GAP = 0.015  # normalised units (largest extent 0.9): parts this close are one body; the
+# tuning characters' hair strands and props stand ≥ 0.02 apart
+
+
+def bridge_parts(centers: np.ndarray, radii: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The sphere graph with pieces that nearly touch the torso's joined to it.
+
+    Rigid game characters and robots are built of parts that do not touch (a shin a hair's breadth
+    below its thigh): each piece of the graph is joined by one edge, between its two spheres
+    nearest surface to surface, to the piece of the largest sphere as it grows (nearest first), if
+    their gap is below BRIDGE_GAP. Pieces farther off (hair strands, props held apart) stay out."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(centers)
+    a = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    k, label = connected_components(a, directed=False)
+    if k < 2:
+        return edges
+    joined = label == label[0]
+    waiting = [c for c in range(k) if c != label[0]]
+    added = []
+    while waiting:
+        best = None
+        body = np.flatnonzero(joined)
+        for c in waiting:
+            part = np.flatnonzero(label == c)
+            gap = (np.linalg.norm(centers[part, None] - centers[None, body], axis=2)
+                   - radii[part, None] - radii[None, body])
+            i, j = np.unravel_index(np.argmin(gap), gap.shape)
+            if best is None or gap[i, j] < best[0]:
+                best = (gap[i, j], c, part[i], body[j])
+        if best[0] >= BRIDGE_GAP:
+            break
+        _, c, i, j = best
+        added.append((min(i, j), max(i, j)))
+        joined |= label == c
+        waiting.remove(c)
+    if not added:
+        return edges
+    return np.concatenate([edges, np.array(added, dtype=edges.dtype).reshape(-1, 2)])
+
+
 def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128,
                max_spheres: int = 1000) -> Discretization:
     """Mesh (normalised frame) → depth grid, medial samples, spheres, graph and shortest paths."""
@@ -389,11 +432,11 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
     if len(medial) < 10:
         raise ValueError("no medial surface found (the shape is too thin or has no parts)")
     centers, radii = pack_spheres(medial, mdepth, max_spheres)
-    edges = sphere_graph(centers, radii, grid)
+    edges = bridge_parts(centers, radii, sphere_graph(centers, radii, grid))
     n = len(centers)
     w = np.linalg.norm(centers[edges[:, 0]] - centers[edges[:, 1]], axis=1)
     a = sp.coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    # keep only the component of the largest sphere (the torso); others are eyes, props, noise
+    # keep only the component of the largest sphere (the torso); others are props and noise
     _, label = connected_components(a, directed=False)
     main = label == label[0]
     if main.sum() < n:

@@ -41,6 +41,8 @@ WEIGHTS = {
     "disjoint": 0.033,
 }
 REJECT = np.inf
+MAX_EXPANSIONS = 4_000  # A* states per threshold; the shared humanoids need at most ~2,000
+HEIGHT_BAND = 0.35  # a leaf's sphere lies within this fraction of the height of the template's leaf
 LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
 BLOCK_PATHS = 32768  # parent-candidate paths per `pair_block` call when a joint's block is computed
@@ -80,12 +82,14 @@ class _Problem:
         fat = set(sk.fat)
         kids = sk.children
         side = self.sides()
+        band = self.height_band(c[:, 1] - r, c[:, 1] + r)
         self.cands = []
         for k, j in enumerate(red.joints):
             if j in fat:
                 cand = np.arange(min(50, self.n))
             elif not kids[j]:
-                cand = np.flatnonzero(disc.extremity & (side[j] * (c[:, 0] - c[0, 0]) >= 0))
+                cand = disc.extremity & (side[j] * (c[:, 0] - c[0, 0]) >= 0)
+                cand = np.flatnonzero(cand & band[j]) if (cand & band[j]).any() else np.flatnonzero(cand)
             else:
                 cand = np.arange(self.n)
             self.cands.append(cand)
@@ -127,6 +131,16 @@ class _Problem:
         x = sk.positions[:, 0] - sk.positions[0, 0]
         paired = np.array([mirror[j] != j for j in range(len(sk))])
         return np.where(paired & (np.abs(x) > 1e-9), np.sign(x), 0.0)
+
+    def height_band(self, lows: np.ndarray, highs: np.ndarray) -> np.ndarray:
+        """(joints, spheres): whether each sphere lies within HEIGHT_BAND of the joint's height in
+        the template, both as fractions of the figure's height (feet near the floor, the head on
+        top, the hands anywhere in between)."""
+        t = self.sk.positions[:, 1]
+        t = (t - t.min()) / max(np.ptp(t), 1e-12)
+        lo, hi = lows.min(), highs.max()
+        mid = (0.5 * (lows + highs) - lo) / max(hi - lo, 1e-12)
+        return np.abs(mid[None, :] - t[:, None]) <= HEIGHT_BAND
 
     # ------------------------------------------------------------------ paths and sub-bones
     def path(self, a: int, b: int) -> np.ndarray:
@@ -421,12 +435,12 @@ def astar(disc: Discretization, sk: Skeleton, threshold: float = 1.0, max_expans
 
 
 def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None,
-          thresholds=(1.0, 2.0, 5.0)) -> Embedding:
+          thresholds=(1.0, 5.0)) -> Embedding:
     """Discrete embedding of every template joint: A* on the reduced skeleton, then the dropped joints
     back along the graph's shortest paths at the template's bone-length fractions."""
     res, prob = None, _Problem(disc, sk, reduce(sk))
     for th in thresholds:
-        res = astar(disc, sk, threshold=th, problem=prob)
+        res = astar(disc, sk, threshold=th, max_expansions=MAX_EXPANSIONS, problem=prob)
         if res is not None:
             break
     if res is None:
@@ -443,10 +457,29 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
         pts = prob.along_paths(nodes, prob.chain_fractions(k))[0]
         for j, x in zip(red.chains[k], pts):
             pos[j] = x
+    pos = _uncross(pos, prob.sides(), sk.mirror_of(), pos[0, 0])
     pos = _extend_leaves(disc, sk, pos, vertices)
     problem = humanoid_problem(prob, placed)
     return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
                      threshold=th, doubts=(problem,) if problem else ())
+
+
+def _uncross(pos: np.ndarray, side: np.ndarray, mirror, mid: float) -> np.ndarray:
+    """Mirror pairs of joints put on each other's side of the midplane x = mid (a path through a
+    dress or a thigh gap that crosses over) swapped back; a joint alone on the wrong side is
+    reflected onto its own."""
+    out = pos.copy()
+    for j, m in enumerate(mirror):
+        if side[j] <= 0 or m == j:
+            continue
+        wrong_j = (out[j, 0] - mid) < 0
+        wrong_m = (out[m, 0] - mid) > 0
+        if wrong_j and wrong_m:
+            out[[j, m]] = out[[m, j]]
+        elif wrong_j or wrong_m:
+            k = j if wrong_j else m
+            out[k, 0] = 2 * mid - out[k, 0]
+    return out
 
 
 def box_fit(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None) -> np.ndarray:

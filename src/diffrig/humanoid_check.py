@@ -7,8 +7,9 @@ tuning sources of ../shared/data (benchmarks/corpus.py) and set well clear of ev
   quadruped stands on four);
 - length: extent front to back against height (a quadruped is longer than tall);
 - arms: how far the embedded hands reach sideways from the chest (an armless walker has none to
-  reach with). Only for templates with the default arm joints: a custom template without arms
-  (legs only) is not asked for them;
+  reach with), refused only where the mesh shows none either (its upper half no wider than its
+  lower half: arms too thin to embed still widen it). Only for templates with the default arm
+  joints: a custom template without arms (legs only) is not asked for them;
 - a head, where no embedding was found: the top of the mesh narrower than its widest part (a box
   or a ball has none);
 - solidity: the solid's volume against its convex hull's (a box or a ball fills its hull; a body
@@ -24,6 +25,9 @@ SUPPORT_MIN = 0.05  # a support: at least this fraction of the slab's largest pi
 MAX_SUPPORTS = 2  # tuning humanoids: 2 (feet) or 1 (a hem); the tuning quadruped: 4
 MAX_LENGTH = 1.2  # depth / height; tuning humanoids ≤ 0.50, the tuning quadruped 2.1
 MIN_REACH = 0.08  # hand's sideways reach / height; tuning humanoids ≥ 0.20 (0.4× that)
+MIN_HAND_TOE = 0.2  # hand tip to toe tip / height; tuning humanoids ≥ 0.4 (hands above the hips)
+MIN_SPREAD = 1.2  # upper half's width / lower half's, below which a mesh shows no arms; tuning
+# humanoids with their arms out ≥ 1.8 (with them down, their hands reach ≥ 0.20 anyway)
 HEAD_SLAB = 0.12  # the top slab, as a fraction of the height
 MAX_HEAD_WIDTH = 0.5  # its width / the widest slab's; tuning humanoids ≤ 0.3, a box 1
 MAX_SOLIDITY = 0.8  # solid volume / convex hull volume; a box or a ball ≈ 1
@@ -45,14 +49,28 @@ def supports(inside: np.ndarray) -> int:
     return int((sizes >= SUPPORT_MIN * sizes.max()).sum())
 
 
-def reach(names, positions: np.ndarray, height: float) -> float | None:
-    """The smaller sideways distance of the two hand tips from the chest, ÷ height (None without
-    the default template's arm joints)."""
-    need = ("chest", "left_hand_end", "right_hand_end")
+def arm_score(names, positions: np.ndarray, height: float) -> float | None:
+    """How well the embedded hands stand for arms: the smallest, over both sides, of the hand tip's
+    sideways distance from the chest ÷ (MIN_REACH × height) and its distance from the toe tip of
+    its side ÷ (MIN_HAND_TOE × height) (a hand put on a leg is no arm); below 1, no arms were
+    found. None without the default template's arm and leg joints."""
+    need = ("chest", "left_hand_end", "right_hand_end", "left_toe_end", "right_toe_end")
     if not all(n in names for n in need):
         return None
-    x = {n: positions[list(names).index(n), 0] for n in need}
-    return min(abs(x["left_hand_end"] - x["chest"]), abs(x["right_hand_end"] - x["chest"])) / height
+    p = {n: positions[list(names).index(n)] for n in need}
+    scores = []
+    for side in ("left", "right"):
+        hand = p[f"{side}_hand_end"]
+        scores.append(min(abs(hand[0] - p["chest"][0]) / (MIN_REACH * height),
+                          np.linalg.norm(hand - p[f"{side}_toe_end"]) / (MIN_HAND_TOE * height)))
+    return float(min(scores))
+
+
+def spread(vertices: np.ndarray) -> float:
+    """Width (along X) of the mesh's upper half ÷ the width of its lower half."""
+    y = vertices[:, 1]
+    upper = y > y.min() + 0.5 * np.ptp(y)
+    return float(np.ptp(vertices[upper, 0]) / max(np.ptp(vertices[~upper, 0]), 1e-12))
 
 
 def head_width(vertices: np.ndarray) -> float:
@@ -102,8 +120,16 @@ def refusal(vertices: np.ndarray, inside: np.ndarray, names, positions: np.ndarr
     if not embedded and head_width(vertices) > MAX_HEAD_WIDTH:
         return (f"not a humanoid: no skeleton embedding was found and nothing on top is narrower "
                 f"than the body (no head); {expected}")
-    r = reach(names, positions, height)
-    if r is not None and r < MIN_REACH:
-        return (f"not a humanoid: no arms were found (its hands would reach {100 * r:.0f} % of its "
-                f"height sideways); {expected}, or give a template without arms (--template)")
+    arms = arm_score(names, positions, height)
+    if arms is not None and arms < 1 and spread(vertices) < MIN_SPREAD:
+        return (f"not a humanoid: no arms were found (no hands away from the chest and the legs); "
+                f"{expected}, or give a template without arms (--template)")
     return None
+
+
+def doubts(vertices: np.ndarray, names, positions: np.ndarray) -> list[str]:
+    """What looks wrong in a rig that was not refused."""
+    arms = arm_score(names, positions, max(float(np.ptp(vertices[:, 1])), 1e-12))
+    if arms is not None and arms < 1:
+        return ["the hands were not found outside the torso (arms too thin or apart from the body?)"]
+    return []

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
 from .mesh import Mesh, MeshError, load_mesh
 from .skeleton import LANDMARKS, Skeleton, humanoid
@@ -150,7 +151,8 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     if e.threshold > 1.0:
         diag["embedding"]["warning"] = ("no embedding under Pinocchio's penalty bound 1; the best one "
                                         f"under {e.threshold:g} was used")
-    diag["doubts"] = [*(orient.doubts if orient is not None else ()), *e.doubts]
+    diag["doubts"] = [*(orient.doubts if orient is not None else ()), *e.doubts,
+                      *humanoid_doubts(m.vertices, template.names, e.positions)]
     ops = None  # bone heat's skeleton-free part, made while the refinement solves
     if refine:
         from . import refine as refine_mod
