@@ -1,10 +1,12 @@
 #!/usr/bin/env python
-"""Benchmark skinning on the ground-truth rigs: nearest-joint (the seed app), bone heat, fitted, Pinocchio.
+"""Benchmark skinning on every shared character with ground-truth weights: nearest joint (the seed app), bone heat, the default, Pinocchio.
 
-    python benchmarks/bench_skin.py [--out benchmarks/results] [--meshes NAME ...] [--poses 20] [--readme]
+    python benchmarks/bench_skin.py [--out benchmarks/results] [--meshes NAME ...] [--methods nearest heat auto fitted]
+                                    [--poses 20] [--readme]
 
-The GROUND-TRUTH skeleton of each rig (MakeHuman shapes with their CMU rig, CesiumMan with its artist
-rig) is skinned, so that only skinning is compared:
+The GROUND-TRUTH skeleton of each rigged character of benchmarks/corpus.py (MakeHuman's rule rigs,
+the artists' rigs of the game characters) is skinned as `diffrig skin MESH --skeleton RIG` does it,
+control joints included, so that only skinning is compared; tuning and validation sources apart:
 
 - weight error: mean over vertices of the L1 distance between predicted and true weight vectors, and
   influence precision / recall (influence = weight > 0.01);
@@ -12,25 +14,14 @@ rig) is skinned, so that only skinning is compared:
   position by a random axis and an angle up to 40°, seed 0; `diffrig.skin.metrics.random_poses`),
   linear-blend skinning with true and predicted weights, mean and max vertex distance in % of the
   mesh height;
-- stretch: the fitted objective's own quality measure on the same held-out poses, mean squared
-  relative change of squared edge lengths of the skinned mesh (lower = more rigid; the ground
-  truth's own value is shown for reference);
-- fitted: as `diffrig skin --method fitted` does it, starting from the shipped skin prior where one
-  names every joint (`mh_base`, learned from mh_base's artist weights: in-sample on mh_base, and the
-  other MakeHuman shapes carry the same weights vertex for vertex, so they test the prior across body
-  shapes, not across artists), and without a prior for comparison; "bone heat + prior" is the prior
-  alone, before the fit;
-- warm time of each method (median of 3 after one warm-up call; bone heat includes the visibility
-  field it builds).
+- stretch: mean squared relative change of squared edge lengths of the skinned mesh;
+- a crash is recorded as the method's result for that character, never hidden;
+- warm time of each method (median of 3 after one warm-up call).
 
-Pinocchio, from ../shared/baselines/pinocchio: its bone heat on the ground-truth skeleton
-(`gt_skeleton_heat/*.npz`, where present) is scored like ours; its weights on ITS OWN 18-joint
-skeleton (`<mesh>/attachment.out.gz`) are scored on deformation only: each of its 17 bones moves
-with the ground-truth joint of the same anatomical bone (its skeleton has no hands or neck, so hand
-and neck vertices follow the forearm / head bone).
-
-Writes OUT/skin.json and OUT/skin.md; --readme replaces the text between `<!-- bench:skin -->` and
-`<!-- /bench:skin -->` in README.md.
+Pinocchio's bone heat on the ground-truth skeleton (../shared/baselines/pinocchio, where present) is
+scored like ours. Writes OUT/skin.json, OUT/skin.md and OUT/skin_worst.png (the characters the
+default deforms worst, each in its worst pose, coloured by the distance from the artist's skinning);
+--readme replaces the text between `<!-- bench:skin -->` and `<!-- /bench:skin -->` in README.md.
 """
 
 from __future__ import annotations
@@ -49,18 +40,18 @@ DATA = REPO / ".." / "shared" / "data"
 PINOCCHIO = REPO / ".." / "shared" / "baselines" / "pinocchio"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-RIGS = {  # name: (mesh, ground-truth rig, Pinocchio heat on that skeleton)
-    "mh_base": ("meshes/makehuman/mh_base/mh_base.obj", "meshes/makehuman/mh_base/mh_base_cmu_mb_rig.txt", None),
-    "mh_male_young": ("meshes/makehuman/mh_male_young/mh_male_young.obj",
-                      "meshes/makehuman/mh_male_young/mh_male_young_cmu_mb_rig.txt", None),
-    "mh_female_young": ("meshes/makehuman/mh_female_young/mh_female_young.obj",
-                        "meshes/makehuman/mh_female_young/mh_female_young_cmu_mb_rig.txt", None),
-    "mh_female_child": ("meshes/makehuman/mh_female_child/mh_female_child.obj",
-                        "meshes/makehuman/mh_female_child/mh_female_child_cmu_mb_rig.txt",
-                        "gt_skeleton_heat/mh_female_child_pinocchio_heat.npz"),
-    "CesiumMan": ("meshes/cesium/CesiumMan.obj", "meshes/cesium/CesiumMan_rig.txt",
-                  "gt_skeleton_heat/CesiumMan_pinocchio_heat_welded_plus_leaf_end_bones.npz"),
-}
+# Pinocchio's bone heat on the ground-truth skeleton, where it was recorded
+PINOCCHIO_HEAT = {"mh_female_child": "gt_skeleton_heat/mh_female_child_pinocchio_heat.npz",
+                  "CesiumMan": "gt_skeleton_heat/CesiumMan_pinocchio_heat_welded_plus_leaf_end_bones.npz"}
+LARGE = 10000  # MakeHuman meshes above this many vertices time bone heat against the 13k-vertex goal
+
+
+def rigged():
+    """Every shared character with ground-truth (artist or MakeHuman rule) weights, in manifest order."""
+    import corpus
+
+    return {c.name: c for c in corpus.characters(DATA) if c.rig is not None}
+
 
 # Pinocchio bone k ends at its joint k+1 (skeleton.out order; its "l" joints are the character's
 # RIGHT): the CMU joint whose outgoing bone is the same anatomical bone.
@@ -69,13 +60,12 @@ PINOCCHIO_BONES_CMU = ["Spine1", "LowerBack", "Head", "RHipJoint", "RightUpLeg",
                        "RightForeArm", "LeftShoulder", "LeftArm", "LeftForeArm"]
 
 
-def ground_truth(name: str):
+def ground_truth(char):
     import diffrig
     from diffrig.skeleton import read_rignet, rignet_weights
 
-    mesh_rel, rig_rel, _ = RIGS[name]
-    m = diffrig.load_mesh(DATA / mesh_rel)
-    sk, skin = read_rignet(DATA / rig_rel)
+    m = diffrig.load_mesh(char.path)
+    sk, skin = read_rignet(char.rig)
     G = rignet_weights(skin, sk, len(m.input_to_vertex))
     vin = m.to_input(m.vertices)[m.input_to_vertex]
     return m, sk, G, vin
@@ -133,38 +123,37 @@ def pinocchio_own(name: str, sk, n_vertices: int):
     return W, [sk.index(j) for j in PINOCCHIO_BONES_CMU]
 
 
-def bench(name: str, poses: int) -> dict:
+METHODS = ("nearest", "heat", "auto")  # measured by default; add "fitted" with --methods
+
+
+def bench(char, poses: int, methods=METHODS, keep=None) -> dict:
+    """One character's entry: every method's scores, and (in `keep`, if given) what the picture of the
+    worst deformations needs."""
     from diffrig import skin as S
     from diffrig.skin import metrics as MT
-    from diffrig.skin.prior import resolve
 
-    m, sk, G, vin = ground_truth(name)
+    m, sk, G, vin = ground_truth(char)
     height = float(np.ptp(vin[:, 1]))
     T = MT.random_poses(sk.parents, sk.positions, poses, 40.0, seed=0)
     faces_in = first_input(m)[m.faces]  # faces in input vertex order
-    res: dict = {"vertices": int(len(m.input_to_vertex)), "joints": len(sk), "poses": poses, "methods": {}}
-    chosen = resolve("auto", sk.names)[0]  # the shipped prior the default fit uses, if any
-    for key, method, prior in (("nearest", "nearest", None), ("heat", "heat", None),
-                               ("fitted_no_prior", "fitted", None), ("fitted", "fitted", "auto")):
-        if key == "fitted_no_prior" and chosen is None:
-            continue  # the same as "fitted"
-        w, t = timed(lambda: S.skin(m, sk, method, prior=prior), runs=1 if method == "fitted" else 3)
-        res["methods"][key] = {**score(w.for_input(m), G, vin, faces_in, T, height), "warm_s": t}
-        if method == "fitted":
-            res["methods"][key]["fit"] = w.diagnostics["fit"]
-        if method == "heat":
-            res["methods"][method]["leaf_extensions"] = w.diagnostics["leaf_extensions"]
-            # what character.glb and weights.npz hold: at most 4 influences (continuous truncation)
-            idx, val = w.top(4, w.for_input(m))
-            W4 = np.zeros_like(G)
-            np.add.at(W4, (np.arange(len(W4))[:, None], idx), val)  # unused slots: (joint 0, weight 0)
-            res["methods"]["heat_exported"] = score(W4, G, vin, faces_in, T, height)
-            if chosen is not None:  # the prior alone, before the fit
-                res["prior"] = chosen.name
-                prior_w = S.Weights(chosen.apply(w.matrix, sk.names), sk.names, "heat+prior")
-                res["methods"]["heat_prior"] = score(prior_w.for_input(m), G, vin, faces_in, T, height)
+    res: dict = {"category": char.category, "source": char.source, "split": char.split,
+                 "artist": not char.rule_rig, "vertices": int(len(m.input_to_vertex)), "joints": len(sk),
+                 "weighted_joints": int((G > 0).any(axis=0).sum()), "poses": poses, "methods": {}}
+    for method in methods:
+        try:
+            w, t = timed(lambda: S.skin(m, sk, method), runs=1 if method == "fitted" else 3)
+        except Exception as exc:  # a crash is a result here: counted, never hidden
+            res["methods"][method] = {"error": f"{type(exc).__name__}: {exc}"}
+            continue
+        W = w.for_input(m)
+        res["methods"][method] = {**score(W, G, vin, faces_in, T, height), "warm_s": t,
+                                  "chose": w.method, "repairs": repairs(w.diagnostics)}
+        if keep is not None:
+            keep[method] = W
+    if keep is not None:
+        keep.update(vertices=vin, faces=faces_in, T=T, G=G, height=height)
     res["ground_truth_stretch"] = stretch(vin, faces_in, G, T)
-    rel = RIGS[name][2]
+    rel = PINOCCHIO_HEAT.get(char.name)
     if rel and (PINOCCHIO / rel).exists():
         d = np.load(PINOCCHIO / rel)
         names = list(d["joint_names"])
@@ -172,110 +161,162 @@ def bench(name: str, poses: int) -> dict:
         # leaf end bones Pinocchio was given move with their leaf joint
         cols = [sk.index(n) if n in sk.names else sk.index(n.rsplit("_end", 1)[0]) for n in names]
         np.add.at(W, (d["vertex"], np.asarray(cols)[d["joint"]]), d["weight"])
-        res["methods"]["pinocchio_heat_gt_skeleton"] = score(W, G, vin, faces_in, T, height)
-        res["methods"]["pinocchio_heat_gt_skeleton"]["joints_given"] = len(names)
-    po = pinocchio_own(name, sk, len(vin))
+        res["methods"]["pinocchio_heat"] = score(W, G, vin, faces_in, T, height)
+    po = pinocchio_own(char.name, sk, len(vin))
     if po is not None:
         Wp, cols = po
         Tp = T[:, cols]  # each Pinocchio bone moves with its CMU joint's transform
-        a = MT.linear_blend(vin, Wp, Tp)
-        b = MT.linear_blend(vin, G, T)
-        dist = np.linalg.norm(a - b, axis=-1) / height * 100
+        dist = np.linalg.norm(MT.linear_blend(vin, Wp, Tp) - MT.linear_blend(vin, G, T), axis=-1) / height * 100
         res["methods"]["pinocchio_own_skeleton"] = {"mean_pct": float(dist.mean()), "max_pct": float(dist.max())}
     return res
 
 
-def render(results: dict) -> str:
+def repairs(diag: dict) -> dict:
+    """What a method had to repair or fall back on (the counts that are not zero)."""
+    keys = ("degenerate_faces", "isolated_vertices", "regularised", "nearest_bone_vertices")
+    out = {k: diag[k] for k in keys if diag.get(k)}
+    if diag.get("fallback_components"):
+        out["fallback_components"] = len(diag["fallback_components"])
+    return out
+
+
+def worst_picture(kept: dict, results: dict, method: str, path: Path, count: int = 6) -> None:
+    """The `count` characters `method` deforms worst, each in its worst pose: the posed mesh (front
+    view) with every face coloured by its vertices' mean distance from the artist's skinning."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from diffrig.skin import metrics as MT
+
+    order = sorted((n for n in kept if "mean_pct" in results["meshes"][n]["methods"].get(method, {})),
+                   key=lambda n: -results["meshes"][n]["methods"][method]["mean_pct"])[:count]
+    if not order:
+        return
+    fig, axes = plt.subplots(1, len(order), figsize=(3.2 * len(order), 4.2), squeeze=False)
+    vmax = 0.0
+    panels = []
+    for name in order:
+        k = kept[name]
+        a = MT.linear_blend(k["vertices"], k[method], k["T"])
+        b = MT.linear_blend(k["vertices"], k["G"], k["T"])
+        err = np.linalg.norm(a - b, axis=-1) / k["height"] * 100
+        pose = int(err.mean(axis=1).argmax())
+        tri = a[pose][k["faces"]]
+        depth = tri[:, :, 2].mean(1)
+        panels.append((name, tri, err[pose][k["faces"]].mean(1), np.argsort(depth), err[pose].mean()))
+        vmax = max(vmax, float(np.percentile(err[pose], 99)))
+    for ax, (name, tri, fe, back_to_front, mean) in zip(axes[0], panels):
+        pc = PolyCollection(tri[back_to_front][:, :, :2], array=fe[back_to_front], cmap="inferno",
+                            clim=(0, vmax), edgecolors="none")
+        ax.add_collection(pc)
+        ax.autoscale()
+        ax.set_aspect("equal")
+        ax.axis("off")
+        ax.set_title(f"{name}\n{results['meshes'][name]['split']}, worst pose {mean:.2f} %H", fontsize=8)
+    fig.colorbar(pc, ax=axes[0].tolist(), shrink=0.7, label="distance from the artist's skinning (% of height)")
+    fig.suptitle(f"Worst deformations of '{method}' (20 random poses ≤ 40°, seed 0)", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+LABELS = {"nearest": "nearest joint", "heat": "bone heat", "auto": "default (auto)", "fitted": "fitted",
+          "pinocchio_heat": "Pinocchio heat, same skeleton", "pinocchio_own_skeleton": "Pinocchio, own skeleton"}
+
+
+def summarise(results: dict, methods) -> dict:
+    meshes = results["meshes"]
+    ok = lambda r, k: "mean_pct" in r["methods"].get(k, {})
+    out: dict = {"crashes": {k: [n for n, r in meshes.items() if "error" in r["methods"].get(k, {})]
+                             for k in methods}}
+    for split in ("tuning", "validation", "all"):
+        names = [n for n, r in meshes.items() if split in ("all", r["split"])]
+        out[split] = {k: {"mean_pct": statistics.mean(meshes[n]["methods"][k]["mean_pct"] for n in names),
+                          "l1": statistics.mean(meshes[n]["methods"][k]["l1"] for n in names)}
+                      for k in methods if names and all(ok(meshes[n], k) for n in names)}
+        out[split]["characters"] = len(names)
+    both = [n for n, r in meshes.items() if ok(r, "heat") and ok(r, "nearest")]
+    out["heat_worse_than_nearest"] = [n for n in both if meshes[n]["methods"]["heat"]["mean_pct"]
+                                      > meshes[n]["methods"]["nearest"]["mean_pct"]]
+    if "auto" in methods:
+        out["auto_worse_than_nearest"] = [n for n, r in meshes.items() if ok(r, "auto") and ok(r, "nearest")
+                                          and r["methods"]["auto"]["mean_pct"] > r["methods"]["nearest"]["mean_pct"]]
+    big = [r["methods"]["heat"]["warm_s"] for r in meshes.values() if ok(r, "heat") and r["vertices"] > LARGE
+           and r["category"] == "makehuman"]
+    out["heat_13k_s"] = statistics.median(big) if big else None
+    return out
+
+
+def render(results: dict, methods) -> str:
     def f(x, nd=3):
         return "–" if x is None else f"{x:.{nd}f}"
 
-    rows = ["| mesh | method | deformation mean / max (%H) | weight L1 | precision / recall | stretch | warm time |",
-            "|---|---|---|---|---|---|---|"]
-    label = {"nearest": "nearest joint (seed app)", "heat": "bone heat (diffrig)",
-             "heat_exported": "bone heat, ≤ 4 influences (as exported)",
-             "heat_prior": "bone heat + the shipped prior (no fit)",
-             "fitted_no_prior": "fitted without a prior (≤ 4 influences)",
-             "fitted": "fitted (diffrig's default: with the prior where one applies; ≤ 4 influences)",
-             "pinocchio_heat_gt_skeleton": "Pinocchio bone heat, same skeleton",
-             "pinocchio_own_skeleton": "Pinocchio, its own skeleton (deformation only)"}
-    for name, r in results["meshes"].items():
-        for k, v in r["methods"].items():
-            what = label[k]
-            if k in ("heat_prior", "fitted") and r.get("prior"):
-                what = what.replace("the shipped prior", f"prior {r['prior']}").replace(
-                    "with the prior where one applies", f"prior {r['prior']}")
-                if name == r["prior"]:
-                    what += ", in-sample: learned here"
-            elif k == "fitted":
-                what = what.replace("with the prior where one applies", "no shipped prior applies")
-            rows.append(f"| {name} | {what} | {f(v['mean_pct'])} / {f(v['max_pct'], 2)} | {f(v.get('l1'))} | "
-                        f"{f(v.get('precision'), 2)} / {f(v.get('recall'), 2)} | {f(v.get('stretch'), 4)} | "
-                        f"{f(v.get('warm_s'), 2) + ' s' if 'warm_s' in v else '–'} |")
-        rows.append(f"| {name} | ground truth | – | – | – | {f(r['ground_truth_stretch'], 4)} | – |")
+    cols = list(methods) + ["pinocchio_heat"]
+    head = "| character | split | vertices | " + " | ".join(LABELS.get(k, k) for k in cols) + " |"
+    rows = ["Deformation error, mean over vertices and 20 random poses (% of height) / weight L1 against the "
+            "artist's (or MakeHuman's) weights; ✗ = crashed.", "", head, "|" + "---|" * (len(cols) + 3)]
+    for split in ("tuning", "validation"):
+        for name, r in results["meshes"].items():
+            if r["split"] != split:
+                continue
+            cells = []
+            for k in cols:
+                v = r["methods"].get(k)
+                cells.append("–" if v is None else "✗" if "error" in v else f"{f(v['mean_pct'])} / {f(v.get('l1'), 2)}")
+            rows.append(f"| {name} | {split} | {r['vertices']} | " + " | ".join(cells) + " |")
     s = results["summary"]
-    lines = ["\n".join(rows), "",
-             f"Held-out meshes (all but mh_base), mean deformation error: bone heat {s['heat_mean']:.3f} %H, "
-             f"fitted {s['fitted_mean']:.3f} %H, nearest joint {s['nearest_mean']:.3f} %H. "
-             "Fitted / bone heat (goal ≤ 0.7), per mesh: "
-             + ", ".join(f"{k} {v:.2f}" for k, v in s["fitted_over_heat_per_mesh"].items())
-             + f"; held-out MakeHuman mean {s['fitted_over_heat_makehuman']:.2f} "
-             f"({'met' if s['fitted_over_heat_makehuman'] <= 0.7 else 'missed'}; their artist weights are "
-             "mh_base's, vertex for vertex, so the prior learned on mh_base is tested across body shapes, not "
-             f"across artists), CesiumMan {s['fitted_over_heat_per_mesh'].get('CesiumMan', float('nan')):.2f} "
-             f"({'met' if s['fitted_over_heat_per_mesh'].get('CesiumMan', 1) <= 0.7 else 'missed'}: no shipped prior "
-             "names its joints). Fitted / Pinocchio's heat on the same skeleton: "
-             + ", ".join(f"{k} {v:.2f}" for k, v in s["fitted_over_pinocchio"].items())
-             + "; bone heat / Pinocchio's heat: "
-             + ", ".join(f"{k} {v:.2f}" for k, v in s["heat_over_pinocchio"].items()) + ". "
-             f"With glTF's 4 influences, as exported, the weights fitted without a prior stretch the posed mesh "
-             f"less: {s['stretch_fitted']:.4f} against bone heat's {s['stretch_heat_exported']:.4f} (held-out "
-             "mean). "
-             f"Bone heat warm on 13k-vertex meshes: {s['heat_13k_s']:.2f} s (Pinocchio's attachment stage "
-             "0.23–0.46 s). Machine: " + results["machine"] + "."]
-    return "\n".join(lines)
+    lines = ["\n".join(rows), "", "| split | characters | " + " | ".join(LABELS.get(k, k) + " (%H / L1)" for k in methods)
+             + " |", "|---|---|" + "---|" * len(methods)]
+    for split in ("tuning", "validation", "all"):
+        lines.append(f"| {split} | {s[split]['characters']} | " + " | ".join(
+            f"{f(s[split][k]['mean_pct'])} / {f(s[split][k]['l1'], 2)}" if k in s[split] else "–" for k in methods) + " |")
+    prec = ["", "Influence precision / recall (weight > 0.01), mean over characters: " + ", ".join(
+        f"{LABELS.get(k, k)} {statistics.mean(r['methods'][k]['precision'] for r in results['meshes'].values() if 'precision' in r['methods'].get(k, {})):.2f}"
+        f" / {statistics.mean(r['methods'][k]['recall'] for r in results['meshes'].values() if 'recall' in r['methods'].get(k, {})):.2f}"
+        for k in methods if any('precision' in r['methods'].get(k, {}) for r in results['meshes'].values())) + "."]
+    crash = ", ".join(f"{LABELS.get(k, k)} {len(v)}" for k, v in s["crashes"].items())
+    tail = [f"Crashes: {crash}. Bone heat worse than nearest joint on: {', '.join(s['heat_worse_than_nearest']) or 'none'}."]
+    if "auto_worse_than_nearest" in s:
+        tail.append(f"Default worse than nearest joint on: {', '.join(s['auto_worse_than_nearest']) or 'none'}.")
+    if s.get("heat_13k_s"):
+        tail.append(f"Bone heat warm on the 13k-vertex MakeHuman meshes: {s['heat_13k_s']:.2f} s (median).")
+    tail.append("Machine: " + results["machine"] + ". Worst deformations: `skin_worst.png`.")
+    return "\n".join(lines + prec + ["", " ".join(tail)])
 
 
 def main(argv=None) -> int:
+    import os
     import platform
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
-    ap.add_argument("--meshes", nargs="*", default=list(RIGS))
+    ap.add_argument("--meshes", nargs="*", default=None, help="names (default: every rigged character)")
+    ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--readme", action="store_true")
     args = ap.parse_args(argv)
     if not (DATA / "README.md").exists():
         print(f"bench_skin: ../shared/data not found at {DATA}", file=sys.stderr)
         return 2
-    import os
-
+    chars = rigged()
+    names = args.meshes or list(chars)
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-               "meshes": {}}
-    for name in args.meshes:
+               "methods": args.methods, "meshes": {}}
+    kept: dict = {}
+    for name in names:
         print(f"bench_skin: {name}", file=sys.stderr)
-        results["meshes"][name] = bench(name, args.poses)
-    held = [n for n in results["meshes"] if n != "mh_base"] or list(results["meshes"])
-    mean = lambda k: statistics.mean(results["meshes"][n]["methods"][k]["mean_pct"] for n in held)
-    ratio = lambda n, a, b: results["meshes"][n]["methods"][a]["mean_pct"] / results["meshes"][n]["methods"][b]["mean_pct"]
-    big = [results["meshes"][n]["methods"]["heat"]["warm_s"] for n in results["meshes"]
-           if results["meshes"][n]["vertices"] > 10000]
-    results["summary"] = {
-        "heat_mean": mean("heat"), "fitted_mean": mean("fitted"), "nearest_mean": mean("nearest"),
-        "fitted_over_heat": mean("fitted") / mean("heat"),
-        "fitted_over_heat_per_mesh": {n: ratio(n, "fitted", "heat") for n in results["meshes"]},
-        "fitted_over_heat_makehuman": statistics.mean(ratio(n, "fitted", "heat") for n in held if n.startswith("mh_"))
-        if any(n.startswith("mh_") for n in held) else float("nan"),
-        "heat_over_pinocchio": {n: ratio(n, "heat", "pinocchio_heat_gt_skeleton") for n, r in results["meshes"].items()
-                                if "pinocchio_heat_gt_skeleton" in r["methods"]},
-        "fitted_over_pinocchio": {n: ratio(n, "fitted", "pinocchio_heat_gt_skeleton") for n, r in results["meshes"].items()
-                                  if "pinocchio_heat_gt_skeleton" in r["methods"]},
-        "heat_13k_s": statistics.median(big) if big else float("nan"),
-        "stretch_heat_exported": statistics.mean(results["meshes"][n]["methods"]["heat_exported"]["stretch"] for n in held),
-        "stretch_fitted": statistics.mean(results["meshes"][n]["methods"].get("fitted_no_prior", results["meshes"][n]["methods"]["fitted"])["stretch"] for n in held),
-    }
+        kept[name] = {}
+        results["meshes"][name] = bench(chars[name], args.poses, args.methods, kept[name])
+    results["summary"] = summarise(results, args.methods)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    worst = "auto" if "auto" in args.methods else args.methods[-1]
+    worst_picture(kept, results, worst, out / "skin_worst.png")
     from bench_rig import publish
 
-    publish(results, render(results), Path(args.out), "skin", "Skinning benchmark", "skin", args.readme)
+    publish(results, render(results, args.methods), out, "skin", "Skinning benchmark", "skin", args.readme)
     return 0
 
 

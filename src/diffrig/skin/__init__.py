@@ -46,8 +46,11 @@ class Weights:
         before normalising, so a joint's weight reaches 0 exactly where it leaves a vertex's top k
         and neighbouring vertices do not tear apart (cutting the tail off instead raised the edge
         stretch of the skinned MakeHuman child 6×; see benchmarks/bench_skin.py). A row whose kept
-        weights would all vanish (ties) keeps its plain top k."""
+        weights would all vanish (ties) keeps its plain top k. A skeleton of fewer than k joints is
+        padded with (joint 0, weight 0) slots."""
         w = np.asarray(self.matrix if matrix is None else matrix, dtype=np.float64)
+        if w.shape[1] < k:
+            w = np.concatenate([w, np.zeros((len(w), k - w.shape[1]))], axis=1)
         idx = np.argsort(-w, axis=1, kind="stable")[:, :k]
         val = np.take_along_axis(w, idx, 1)
         if w.shape[1] > k:

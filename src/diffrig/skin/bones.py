@@ -6,6 +6,11 @@ child: J → child (zero-length segments, e.g. CMU's Hips → LHipJoint, are poi
 lies well inside the mesh (CesiumMan's last neck joint is the whole head, its hands and feet too) gets
 a segment of its own, from the leaf along its parent's direction to where that ray leaves the mesh,
 when that is more than a quarter of the parent bone; a leaf on (or just under) the surface (MakeHuman's `*_end` tails, diffrig's own end joints) is a tail and owns nothing.
+
+A joint well outside the mesh is a control, not a deforming joint (game rigs' root at the floor, IK
+targets and pole vectors, Blender's MASTER bone): no segment starts or ends at it, so it takes no
+weight and its shortcut bones (root → IK foot) do not pull the limbs they cross. Should every joint
+be outside (a skeleton in another frame), all segments are kept.
 """
 
 from __future__ import annotations
@@ -43,14 +48,15 @@ def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np
 
 
 def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
-               tail_depth: float = 0.008) -> Bones:
+               tail_depth: float = 0.008, control_depth: float = 0.01) -> Bones:
     """Segments for skinning a joint tree posed at `positions` inside the mesh (same frame).
 
     leaf_depth: a leaf inside the mesh owns an extension segment when the ray from it along its
     parent bone's direction stays inside for more than this fraction of the parent bone's length;
     tail_depth: a leaf closer to the surface than this fraction of the mesh's largest extent is a
     tail (MakeHuman's ends lie ≤ 0.61 % deep, mh_base's thumb tips the deepest; CesiumMan's weighted
-    leaves ≥ 1.08 %).
+    leaves ≥ 1.08 %); control_depth: a joint outside the mesh by more than this fraction of its
+    largest extent is a control (see the module docstring).
     """
     from ..mesh import surface_queries
 
@@ -58,10 +64,14 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
     pos = np.asarray(positions, dtype=np.float64)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
+    control = controls(pos, v, f, control_depth)
     child = np.flatnonzero(parents >= 0)
+    deforming = ~control[child] & ~control[parents[np.maximum(child, 0)]]
+    if deforming.any():
+        child = child[deforming]
     start, end, owner = [pos[parents[child]]], [pos[child]], [parents[child]]
     leaves = np.setdiff1d(np.arange(len(pos)), parents[child])
-    leaves = leaves[parents[leaves] >= 0]
+    leaves = leaves[(parents[leaves] >= 0) & ~control[leaves]]
     keep = np.zeros(0, np.int64)
     tips = np.zeros((0, 3))
     if len(leaves):
@@ -83,6 +93,16 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
     owner.append(keep)
     return Bones(np.concatenate(start), np.concatenate(end), np.concatenate(owner),
                  np.r_[np.zeros(len(child), bool), np.ones(len(keep), bool)])
+
+
+def controls(positions, vertices, faces, depth: float) -> np.ndarray:
+    """(J,) bool: joints outside the mesh by more than `depth` × its largest extent."""
+    from ..mesh import surface_queries
+
+    q = np.ascontiguousarray(positions, dtype=np.float64)
+    queries = surface_queries(vertices, faces)
+    extent = float(np.ptp(vertices, axis=0).max())
+    return ~queries.inside(q) & (np.sqrt(queries.squared_distance(q)[0]) > depth * extent)
 
 
 def point_segment_distance(points, start, end):

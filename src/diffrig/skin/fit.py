@@ -113,10 +113,13 @@ def fit_args(vertices, faces, parents, positions, heat_w, bones, opts: FitOption
     """The arrays `loss` needs (float32), and the initial logits."""
     import jax.numpy as jnp
 
+    from .heat import solid_faces
     from .laplacian import cotangent_laplacian, mass_matrix
     from .metrics import random_rotations
 
     v = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    faces = faces[solid_faces(v, faces)]  # zero-area faces' cotangents would swamp the edge weights
     L = cotangent_laplacian(v, faces).tocoo()
     off = L.row < L.col
     edges = np.stack([L.row[off], L.col[off]], 1)

@@ -59,20 +59,36 @@ def visibility(vertices, normals, closest, depth_at, tolerance: float, *, sample
 @dataclass(frozen=True)
 class HeatOperators:
     """What bone heat needs of a mesh whatever the skeleton (computed ahead by `heat_operators`,
-    e.g. while the refinement solves): the cotangent Laplacian, the lumped mass (n,), unit vertex
-    normals (n, 3) and each vertex's connected component (n,)."""
+    e.g. while the refinement solves): the cotangent Laplacian and the lumped mass (n,) of the faces
+    with an area (`solid_faces`), unit vertex normals (n, 3), each vertex's connected component (n,)
+    through those faces, and how many faces were left out as degenerate."""
 
     laplacian: sp.csr_matrix
     mass: np.ndarray
     normals: np.ndarray
     components: np.ndarray
+    degenerate_faces: int = 0
+
+
+DEGENERATE = 1e-8  # a face whose twice-area is below this × its longest edge² is a needle or a cap
+
+
+def solid_faces(vertices, faces, tolerance: float = DEGENERATE) -> np.ndarray:
+    """(m,) bool: faces with a usable area. Zero-area faces make cotangents of ±1/ε that swamp the
+    Laplacian's other entries, so they are left out of it (and of the mass) instead."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    longest = np.max([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)], axis=0)
+    return np.linalg.norm(np.cross(b - a, c - a), axis=1) > tolerance * longest
 
 
 def heat_operators(vertices, faces) -> HeatOperators:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    return HeatOperators(cotangent_laplacian(v, f), mass_matrix(v, f).diagonal(), vertex_normals(v, f),
-                         components(f, len(v)))
+    good = f[solid_faces(v, f)]
+    return HeatOperators(cotangent_laplacian(v, good), mass_matrix(v, good).diagonal(), vertex_normals(v, f),
+                         components(good, len(v)), int(len(f) - len(good)))
 
 
 def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance: float, *,
@@ -102,7 +118,7 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     share = np.zeros_like(tied)
     share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance,
                                      facing=facing)
-    diag: dict = {"method": "heat", "fallback_components": []}
+    diag: dict = {"method": "heat", "fallback_components": [], "degenerate_faces": ops.degenerate_faces}
     seen = share.any(axis=1)
     comp = ops.components
     for c in np.unique(comp):  # a component no bone can see: heat it from its nearest bones
@@ -112,6 +128,9 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
             diag["fallback_components"].append(int(c))
     diag["vertices_without_visible_bone"] = int((~share.any(axis=1)).sum())
     diag["components"] = int(comp.max() + 1)
+    M = ops.mass
+    isolated = M <= 0  # no face with an area: nothing diffuses there, it takes its nearest bones
+    diag["isolated_vertices"] = int(isolated.sum())
 
     h_ib = np.where(share, heat / d_k**2, 0.0)  # (n, k) heat each vertex gets from each candidate
     owner = bones.owner[order]
@@ -119,12 +138,41 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     rhs = np.bincount((np.arange(n)[:, None] * n_joints + owner).ravel(), h_ib.ravel(),
                       minlength=n * n_joints).reshape(n, n_joints)
     H = h_ib.sum(axis=1)
-    M = ops.mass
-    A = (-ops.laplacian + sp.diags(M * H)).tocsc()
-    cols = np.flatnonzero(rhs.any(axis=0))
+    nearest = nearest_bone_weights(tied, d_k, owner, heat, n_joints)
+    # an isolated vertex's row is the identity, its right-hand side its nearest bones' shares
+    diagonal = np.where(isolated, 1.0, M * H)
+    B = np.where(isolated[:, None], nearest, M[:, None] * rhs)
+    A = (-ops.laplacian + sp.diags(diagonal)).tocsc()
+    cols = np.flatnonzero(B.any(axis=0))
     w = np.zeros((n, n_joints))
-    w[:, cols] = factorise(A).solve(np.ascontiguousarray(M[:, None] * rhs[:, cols]))
-    return normalise(w), diag
+    w[:, cols], diag["regularised"] = solve(A, np.ascontiguousarray(B[:, cols]))
+    w = normalise(w)
+    lost = ~(w.sum(axis=1) > 0.5)  # rows the solve left empty or not finite
+    w[lost] = nearest[lost]
+    diag["nearest_bone_vertices"] = int(lost.sum())
+    return w, diag
+
+
+def nearest_bone_weights(tied, d_k, owner, heat: float, n_joints: int) -> np.ndarray:
+    """(n, n_joints) float32: each vertex's heat shares of its nearest (tied) bones, the weights a
+    vertex takes where diffusion cannot reach it."""
+    n = len(tied)
+    h = np.where(tied, heat / d_k**2, 0.0)
+    out = np.bincount((np.arange(n)[:, None] * n_joints + owner).ravel(), h.ravel(),
+                      minlength=n * n_joints).reshape(n, n_joints)
+    return (out / np.maximum(out.sum(axis=1, keepdims=True), 1e-300)).astype(np.float32)
+
+
+def solve(A, B, shift: float = 1e-9):
+    """A⁻¹ B by one factorisation and whether it had to be regularised: a factor that is exactly
+    singular (a block no heat reaches, round-off in a badly graded block) is retried on A + δI, δ a
+    `shift` of A's largest diagonal entry, which leaves a well-posed system's solution unchanged to
+    that order."""
+    try:
+        return factorise(A).solve(B), False
+    except RuntimeError:
+        delta = shift * float(np.abs(A.diagonal()).max() or 1.0)
+        return factorise((A + delta * sp.identity(A.shape[0], format="csc")).tocsc()).solve(B), True
 
 
 def factorise(A):
