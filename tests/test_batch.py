@@ -347,8 +347,11 @@ def test_fix_orientation_rigs_a_lying_mesh_and_is_part_of_resume(cluster, tmp_pa
     tm.vertices = np.asarray(tm.vertices)[:, [0, 2, 1]] * [1, -1, 1]  # lying on its back (+Z up)
     tm.export(folder / "lying.obj")
     out = tmp_path / "out"
-    refused = batch.run_batch(folder, out, client=cluster, progress=False)
-    assert refused.exit_code == 1 and "fix-orientation" in refused.records[0].error
+    settled = batch.run_batch(folder, out, client=cluster, progress=False)  # by the embedding
+    assert settled.exit_code == 0, settled.records[0].error
+    g = read_glb(out / "lying" / "character.glb")
+    assert np.allclose(np.abs(np.asarray(g["extras"]["upright_rotation"])),
+                       [[1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=1e-9)
     fixed = batch.run_batch(folder, out, client=cluster, progress=False, fix_orientation=True)
     assert fixed.exit_code == 0 and fixed.records[0].fix_orientation, fixed.records[0].error
     check_outputs(out / "lying")

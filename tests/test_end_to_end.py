@@ -114,5 +114,6 @@ def test_rig_runs_blas_on_one_thread_and_restores_it(small_mesh_path, monkeypatc
         diffrig.rig(small_mesh_path, skin=None)
         after = blas()
     assert len(before) >= 2 and before == [2] * len(before)  # numpy's and scipy's libraries
-    assert seen == [[1] * len(before)]
+    assert seen and all(s == [1] * len(before) for s in seen)  # (more than one call where the
+    # upright embedding is checked against a head-down one)
     assert after == before

@@ -351,16 +351,27 @@ def test_fixed_orientation_gives_the_upright_mesh_exactly():
     assert done >= 1
 
 
-def test_an_unsure_orientation_is_rigged_in_the_files_frame_with_the_doubt():
-    """A character on its side, whose head end the test cannot tell: rigged, not refused."""
-    v, f = _raw("meshes/lowpoly/human_male.obj")
+@pytest.mark.parametrize("relative", ["meshes/lowpoly/human_male.obj",
+                                      "meshes/makehuman/mh_female_child/mh_female_child.obj"])
+def test_orientations_the_cues_cannot_settle_are_settled_by_the_embedding(relative):
+    """Lying down or standing on its head, where the width cues are weak: `rig` tries the
+    template head up and head down and keeps the frame it fits far better, so most of the 24
+    orientations come out upright; none comes out wrong without a doubt or a refusal."""
+    v, f = _raw(relative)
+    settled = 0
     for r in _axis_rotations():
         m = mesh_from_arrays(v @ r.T, f, path="rotated.obj")
-        if not m.reoriented and not m.report.orientation.ok:
-            break
-    rig = diffrig.rig(m, skin=None)
-    assert any("file's own frame was kept" in d for d in rig.diagnostics["doubts"])
-    assert np.isfinite(rig.positions).all()
+        try:
+            rig = diffrig.rig(m, skin=None, refine=False)
+        except diffrig.RigError as exc:
+            assert "--fix-orientation" in str(exc)
+            continue
+        if np.allclose(rig.mesh.rotation @ r, np.eye(3), atol=1e-12):
+            settled += 1
+            assert np.allclose(r, np.eye(3)) or any("re-oriented" in s for s in rig.mesh.report.repairs)
+        else:
+            assert rig.diagnostics["doubts"]
+    assert settled >= 20  # of 24 (the cues alone: 4 on the low-poly man)
 
 
 # ------------------------------------------------------------------------------ repairs, components

@@ -464,6 +464,29 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
                      threshold=th, doubts=(problem,) if problem else ())
 
 
+FLIP_MARGIN = 3.0  # penalty ratio that settles up from down; on the tuning humanoids ≥ 26
+
+
+HEAD_DOWN = (np.diag([-1.0, -1.0, 1.0]), np.diag([1.0, -1.0, -1.0]))  # half turns about Z and X
+
+
+def upside_down(disc: Discretization, sk: Skeleton, vertices, upright: Embedding):
+    """Whether the mesh is upside down, by embedding the template turned head down as well (half a
+    turn about Z, or about X for one that also faces away): (True, the turn) or (False, None)
+    where the best head-down embedding's penalty and the upright one's differ by FLIP_MARGIN,
+    else (None, None)."""
+    best, turn = np.inf, None
+    for r in HEAD_DOWN:
+        pen = embed(disc, sk.with_positions(sk.positions @ r.T), vertices).penalty
+        if pen < best:
+            best, turn = pen, r
+    if best * FLIP_MARGIN < upright.penalty:
+        return True, turn
+    if upright.penalty * FLIP_MARGIN < best:
+        return False, None
+    return None, None
+
+
 def _uncross(pos: np.ndarray, side: np.ndarray, mirror, mid: float) -> np.ndarray:
     """Mirror pairs of joints put on each other's side of the midplane x = mid (a path through a
     dress or a thigh gap that crosses over) swapped back; a joint alone on the wrong side is

@@ -103,6 +103,13 @@ def refusal(vertices: np.ndarray, inside: np.ndarray, names, positions: np.ndarr
     """Why this upright mesh (normalised frame) is clearly not a humanoid, or None; embedded:
     whether the search found an embedding (else the template was only fitted to the box);
     spacing: the voxel size of `inside`; orientation_doubt: the file's frame was kept unsure."""
+    why = _refusal(vertices, inside, names, positions, embedded, spacing)
+    if why and orientation_doubt:
+        why += " (if it is a humanoid lying down or upside down, rerun with --fix-orientation)"
+    return why
+
+
+def _refusal(vertices, inside, names, positions, embedded, spacing) -> str | None:
     ext = np.ptp(vertices, axis=0)
     height = max(float(ext[1]), 1e-12)
     expected = "diffrig rigs two-legged characters with arms, standing upright"
@@ -111,10 +118,8 @@ def refusal(vertices: np.ndarray, inside: np.ndarray, names, positions: np.ndarr
         return (f"not a humanoid: it stands on {n} separate supports (a four-legged animal or "
                 f"furniture?); {expected}")
     if ext[2] > MAX_LENGTH * height:
-        hint = (" (if it is a humanoid lying down, rerun with --fix-orientation)"
-                if orientation_doubt else "")
         return (f"not a humanoid: it is {ext[2] / height:.1f}× longer front to back than tall "
-                f"(a four-legged animal?); {expected}{hint}")
+                f"(a four-legged animal?); {expected}")
     if spacing is not None and solidity(vertices, inside, spacing) > MAX_SOLIDITY:
         return f"not a humanoid: it is a convex blob (no limbs stand out of it); {expected}"
     if not embedded and head_width(vertices) > MAX_HEAD_WIDTH:

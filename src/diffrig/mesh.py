@@ -63,12 +63,19 @@ class Orientation:
     message: str
     sure: bool = True  # every cue agreed clearly (else `doubts` says which did not)
     doubts: tuple[str, ...] = ()
+    head_evidence: float = 1.0  # `_up_sign` for the head at the detected up: > 0 agrees with it
 
     def as_dict(self) -> dict:
         names = "XYZ"
         fmt = lambda a: ("+" if a[1] > 0 else "-") + names[a[0]]
         return {"up": fmt(self.up), "forward": fmt(self.forward), "ok": self.ok, "sure": self.sure,
                 "message": self.message, "doubts": list(self.doubts)}
+
+    def head_in_question(self, reoriented: bool) -> bool:
+        """Whether the head end is worth checking by embedding: the frame in use is thought
+        upright (the file's, or the one applied) but the width cues are weak or against it."""
+        upright = reoriented or self.ok or self.up == (1, 1)
+        return upright and (HEAD_DOUBT in self.doubts or self.head_evidence < UP_SURE)
 
 
 @dataclass(frozen=True)
@@ -537,7 +544,7 @@ def detect_orientation(vertices: np.ndarray) -> Orientation:
     """Guess the up and forward axes of a standing humanoid, and whether the guess is sure.
 
     The file's +Y is taken as up unless the mesh is clearly lying down (its Y extent the smallest
-    and well below the largest). The left-right axis is the horizontal one the body is most
+    and well below the largest, or Y its mirror axis). The left-right axis is the horizontal one the body is most
     mirror-symmetric about; forward is the remaining one, its sign where the toes stick out of the
     lowest slab. Only a sure guess (`Orientation.sure`) is applied by default; anything else is
     reported as a doubt."""
@@ -547,19 +554,25 @@ def detect_orientation(vertices: np.ndarray) -> Orientation:
     gaps = _mirror_gaps(p, ext)
     doubts = []
     lying = ext[1] == ext.min() and ext[1] < LYING_RATIO * ext.max()
-    if lying:
+    on_side = gaps[1] < MIRROR_SURE * min(gaps[0], gaps[2])  # Y is the left-right axis
+    if lying or on_side:
         others = [0, 2]
-        lr = others[int(np.argmin(gaps[others]))]
-        up = [a for a in others if a != lr][0]
+        if on_side:
+            lr, up = 1, others[int(np.argmax(ext[others]))]  # the depth is the smallest extent
+        else:
+            lr = others[int(np.argmin(gaps[others]))]
+            up = [a for a in others if a != lr][0]
         cue = _up_sign(p, up, lr)
         up_sign = 1 if cue >= 0 else -1
+        evidence = abs(cue)
         if abs(cue) < UP_SURE:
             doubts.append("which end is the head is unclear")
     else:
         up, up_sign = 1, 1
         lr = 0 if gaps[0] <= gaps[2] else 2
-        if _up_sign(p, up, lr) < 0:  # head and feet look swapped: then the feet cue below is moot
-            doubts.append("the head may be at -Y")
+        evidence = _up_sign(p, up, lr)
+        if evidence < 0:  # head and feet look swapped: then the feet cue below is moot
+            doubts.append(HEAD_DOUBT)
     fwd = 3 - up - lr
     if gaps[lr] > MIRROR_SURE * gaps[fwd]:
         doubts.append("the left-right axis is unclear (the body is not mirror-symmetric)")
@@ -581,7 +594,7 @@ def detect_orientation(vertices: np.ndarray) -> Orientation:
     if canonical:  # the guess agrees with the file's frame: only a doubt about up remains
         doubts = [d for d in doubts if "head" in d]
     return Orientation((up, up_sign), (fwd, fwd_sign), canonical, msg, sure=not doubts,
-                       doubts=tuple(doubts))
+                       doubts=tuple(doubts), head_evidence=float(evidence))
 
 
 def orientation_rotation(o: Orientation) -> np.ndarray:
@@ -592,6 +605,37 @@ def orientation_rotation(o: Orientation) -> np.ndarray:
     fw[o.forward[0]] = o.forward[1]
     x = np.cross(up, fw)
     return np.stack([x, up, fw])
+
+
+HEAD_DOUBT = "the head may be at -Y"
+
+
+def turned(m: Mesh, turn: np.ndarray, why: str) -> Mesh:
+    """`m` turned by `turn` (a rotation between signed axes) in its normalised frame, which keeps
+    the box centred on the origin and its largest extent; then turned to face +Z where the
+    orientation test is sure of that. `why` is recorded in the repairs."""
+    head_up = detect_orientation(m.vertices @ turn.T)
+    if not head_up.ok and head_up.sure and head_up.up == (1, 1):
+        turn = orientation_rotation(head_up) @ turn
+    doubts = tuple(d for d in head_up.doubts if d != HEAD_DOUBT)
+    v = np.ascontiguousarray(m.vertices @ turn.T)
+    v.flags.writeable = False
+    o = replace(m.report.orientation, ok=False, doubts=doubts, sure=not doubts, message=why)
+    report = replace(m.report, orientation=o, repairs=m.report.repairs + (f"re-oriented: {why}",))
+    return replace(m, vertices=v, rotation=turn @ m.rotation, report=report)
+
+
+def settle_head(m: Mesh, turn: np.ndarray | None) -> Mesh:
+    """`m` with its doubt about which end is the head settled (by the embedding, see
+    `embed.upside_down`): turned head up by `turn` (a half turn) if it was upside down, else
+    (None) the doubt dropped."""
+    if turn is not None:
+        return turned(m, turn, "the character was upside down (its embedding fits far better "
+                               "head down)")
+    o = m.report.orientation
+    doubts = tuple(d for d in o.doubts if d != HEAD_DOUBT)
+    o = replace(o, doubts=doubts, sure=not doubts)
+    return replace(m, report=replace(m.report, orientation=o))
 
 
 def load_mesh(path, *, fix_orientation: bool | None = None, repair: bool = True) -> Mesh:

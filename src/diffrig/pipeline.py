@@ -17,7 +17,7 @@ import numpy as np
 
 from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
-from .mesh import Mesh, MeshError, load_mesh
+from .mesh import HEAD_DOUBT, Mesh, MeshError, load_mesh, orientation_rotation, settle_head, turned
 from .skeleton import LANDMARKS, Skeleton, humanoid
 
 RIG_FORMAT = "diffrig-rig/1"
@@ -131,6 +131,8 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     with _timed(timings, "embed", progress):
         try:
             e = embed_mod.embed(d, template, m.vertices)
+            if fix_orientation is not False:
+                m, d, e = _settle_orientation(m, d, e, template, resolution)
         except ValueError as exc:
             raise RigError(where, str(exc)) from None
         orient = m.report.orientation if m.report else None
@@ -174,6 +176,39 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
+
+
+def _settle_orientation(m: Mesh, d, e, template: Skeleton, resolution: int):
+    """Where the orientation test left the head end in question, let the embedding settle it
+    (`embed.upside_down`): a mesh standing on its head is turned over; one lying down that the
+    test kept in the file's frame is tried in the frame it guessed. Returns (mesh, its
+    discretization, its embedding), unchanged where the embedding cannot tell either."""
+    from . import discretize as disc_mod
+    from . import embed as embed_mod
+
+    o = m.report.orientation if m.report else None
+    if o is None:
+        return m, d, e
+    if not m.reoriented and not o.ok and o.up[0] != 1:  # lying, kept: try the frame guessed
+        guess = turned(m, orientation_rotation(o), f"{o.message.split(' (')[0]}, settled by "
+                                                   "the embedding")
+        d2 = disc_mod.discretize(guess.vertices, guess.faces, resolution=resolution)
+        e2 = embed_mod.embed(d2, template, guess.vertices)
+        flip, turn = embed_mod.upside_down(d2, template, guess.vertices, e2)
+        if flip is None:
+            return m, d, e
+        m, d, e = guess, d2, e2
+    elif o.head_in_question(m.reoriented):
+        flip, turn = embed_mod.upside_down(d, template, m.vertices, e)
+        if flip is None or (flip is False and HEAD_DOUBT not in o.doubts):
+            return m, d, e
+    else:
+        return m, d, e
+    m = settle_head(m, turn)
+    if flip:
+        d = disc_mod.discretize(m.vertices, m.faces, resolution=resolution)
+        e = embed_mod.embed(d, template, m.vertices)
+    return m, d, e
 
 
 def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, disc=None, prior="auto",
