@@ -65,6 +65,7 @@ class Discretization:
     pred: np.ndarray
     extremity: np.ndarray
     root_sphere: int
+    inside: np.ndarray | None = None  # (nx, ny, nz) bool: the grid points inside the mesh
 
     @property
     def grid(self) -> Grid:
@@ -459,4 +460,5 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
     extremity = np.array([all(g[i] >= g[j] for j in adj[i]) and len(adj[i]) > 0 for i in range(n)])
     return Discretization(_grid=full, spacing=grid.spacing, medial=medial, medial_depth=mdepth,
                           centers=centers, radii=radii, edges=edges, dist=dist.astype(np.float64),
-                          pred=pred.astype(np.int64), extremity=extremity, root_sphere=0)
+                          pred=pred.astype(np.int64), extremity=extremity, root_sphere=0,
+                          inside=inside)

@@ -136,7 +136,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
         except ValueError as exc:
             raise RigError(where, str(exc)) from None
         orient = m.report.orientation if m.report else None
-        why = humanoid_refusal(m.vertices, d.grid.depth > 0, template.names, e.positions,
+        why = humanoid_refusal(m.vertices, d.inside, template.names, e.positions,
                                embedded=bool(e.spheres), spacing=d.spacing,
                                orientation_doubt=bool(orient is not None and orient.doubts))
         if why:
