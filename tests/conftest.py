@@ -125,3 +125,16 @@ def input_vertices(path) -> np.ndarray:
     import trimesh
 
     return np.asarray(trimesh.load(path, process=False, force="mesh").vertices, dtype=np.float64)
+
+
+def stop_process(proc) -> None:
+    """Terminate a child process (a server under test), killing it if it does not exit in 10 s."""
+    import subprocess
+
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)

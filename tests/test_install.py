@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO_ROOT, SMALL_MESH, _in_ci, shared_file
+from conftest import REPO_ROOT, SMALL_MESH, _in_ci, shared_file, stop_process
 from test_viewer import SIZE, Page
 from test_viewer import browser  # noqa: F401  (a fixture shared with the viewer tests)
 
@@ -122,18 +122,9 @@ class Venv:
             if proc.poll() is not None:
                 break
             time.sleep(0.05)
-        _stop(proc)
+        stop_process(proc)
         pytest.fail(f"diffrig {args[0]} from the wheel printed no URL (rc={proc.poll()}): {err.read_text()[-2000:]}")
 
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 # -- fixtures -------------------------------------------------------------------------------------------------
@@ -282,7 +273,7 @@ def viewing(venv, rigged):
     port = _free_port()
     proc, url = venv.start("view", rigged / "character.glb", "--no-browser", "--port", port, log="view")
     yield url, port
-    _stop(proc)
+    stop_process(proc)
 
 
 def test_view_from_the_wheel_serves_the_page_scripts_and_three(viewing, rigged):
@@ -337,4 +328,4 @@ def test_serve_from_the_wheel(venv):
         assert proc.poll() is None
         assert "Traceback" not in (venv.root / "serve.err").read_text()
     finally:
-        _stop(proc)
+        stop_process(proc)

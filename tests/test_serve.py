@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, shared_file
+from conftest import REPO_ROOT, shared_file, stop_process
 from test_viewer import EXIT_USER_ERROR, SIZE, Page, _require_viewer_assets, nonbackground
 from test_viewer import browser  # noqa: F401  (a fixture shared with the viewer tests)
 
@@ -101,15 +101,6 @@ def _start_serve(tmp: Path, *args):
     pytest.fail(f"diffrig serve printed no URL (rc={proc.poll()}): {err.read_text()[-2000:]}")
 
 
-def _stop(proc) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
-
 
 # -- fixtures -------------------------------------------------------------------------------------------------
 
@@ -128,7 +119,7 @@ def app(inputs, tmp_path_factory):
     proc, url, out, err = _start_serve(root, "--port", port, "--workdir", workdir, "--max-upload-mb", LIMIT_MB)
     yield {"proc": proc, "url": url, "base": f"http://127.0.0.1:{port}", "port": port, "workdir": workdir,
            "root": root, "out": out, "err": err}
-    _stop(proc)
+    stop_process(proc)
 
 
 @pytest.fixture(scope="module")
@@ -390,7 +381,7 @@ def test_a_work_folder_used_again_lists_its_models(app, tmp_path):
         status, glb = _request(f"http://127.0.0.1:{port}{entry['url']}")
         assert status == 200 and glb == (app["workdir"] / "models" / entry["id"] / "character.glb").read_bytes()
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def _wait_job(base: str, job_id: str, timeout: float = 60.0) -> dict:
@@ -592,7 +583,7 @@ def test_cli_serve_warns_when_not_loopback_only(tmp_path):
         warning = err.read_text().strip().splitlines()
         assert len(warning) == 1 and warning[0].startswith("diffrig: warning: listening on 0.0.0.0"), warning
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def test_cli_serve_default_workdir_is_a_new_temp_folder(tmp_path):
@@ -616,7 +607,7 @@ def test_cli_serve_default_workdir_is_a_new_temp_folder(tmp_path):
         assert (workdir / "models").is_dir()
         assert err.read_text() == ""  # loopback: no warning
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def test_a_running_job_is_never_reported_as_queued(tmp_path):
