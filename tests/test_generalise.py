@@ -61,14 +61,34 @@ def test_multipart_t_pose_characters_rig_upright_with_limbs_apart(relative):
     assert _joint(r, "left_hand_end")[0] - _joint(r, "chest")[0] > 0.3 * height
 
 
-def test_long_dress_rigs_with_its_doubt_not_refused():
-    """Legs joined by a dress down to the floor: no limb search succeeds, the template is fitted
-    to the mesh instead and the doubt is reported (Pinocchio needed the user's hint)."""
+def test_long_dress_rigs_with_the_legs_apart_and_down_to_the_floor():
+    """Legs inside a dress open at the hem: the hem's hole joins inside and outside into one grid
+    region, which `inside_mask` now labels point by point, so the legs inside are found."""
     r = diffrig.rig(shared_file(DRESS), skin=None)
-    assert any("template was fitted" in d for d in r.diagnostics["doubts"])
-    assert np.isfinite(r.positions).all()
+    assert not r.diagnostics["doubts"], r.diagnostics["doubts"]
     _sides_ok(r)
-    assert _joint(r, "head")[1] > _joint(r, "hips")[1] > _joint(r, "left_ankle")[1]
+    assert _joint(r, "head")[1] > _joint(r, "hips")[1] > _joint(r, "left_knee")[1] > _joint(r, "left_ankle")[1]
+    m = r.mesh
+    ankle = m.from_input(_joint(r, "left_ankle")[None])[0]
+    assert ankle[1] < m.vertices[:, 1].min() + 0.12 * m.height
+
+
+def test_box_fit_puts_the_template_on_the_mesh():
+    """The fallback where no embedding exists: the template stretched onto the mesh's box, its
+    arms out to the mesh's outermost points, sides kept."""
+    from diffrig import embed as embed_mod
+
+    m = diffrig.load_mesh(shared_file(DRESS))
+    d = disc_mod.discretize(m.vertices, m.faces)
+    sk = diffrig.humanoid()
+    pos = embed_mod.box_fit(d, sk, np.asarray(m.vertices))
+    at = lambda n: pos[sk.index(n)]
+    assert at("head")[1] > at("chest")[1] > at("hips")[1] > at("left_knee")[1] > at("left_ankle")[1]
+    assert at("left_hand_end")[0] == pytest.approx(m.vertices[:, 0].max(), abs=1e-9)
+    assert at("right_hand_end")[0] == pytest.approx(m.vertices[:, 0].min(), abs=1e-9)
+    for name in sk.names:
+        if name.startswith("left_"):
+            assert at(name)[0] > at("right_" + name[5:])[0], name
 
 
 @pytest.mark.parametrize("relative,why", [
@@ -117,3 +137,39 @@ def test_bridge_joins_near_parts_only():
     radii = np.array([0.05, 0.05, 0.05])
     edges = disc_mod.bridge_parts(centers, radii, np.zeros((0, 2), int))
     assert edges.tolist() == [[0, 1]]
+
+
+def _landmarks(r):
+    names = ("hips", "chest", "head", "left_knee", "right_knee", "left_elbow", "right_elbow",
+             "left_ankle", "right_ankle")
+    return np.array([r.mesh.from_input(_joint(r, n)[None])[0] for n in names])
+
+
+@pytest.mark.parametrize("augment", [
+    "scale", "holes",
+    pytest.param("remesh", marks=pytest.mark.xfail(strict=True, reason=(
+        "measured shortfall: remeshed, the search places the chest on another sphere, 6 % of "
+        "the height away"))),
+])
+def test_augmented_character_rigs_like_the_original(augment):
+    """The same character scaled by 1000, remeshed (each triangle split in four) or with 2 % of
+    its faces punched out: the joints land within 2 % of the height of the original's (in the
+    normalised frame)."""
+    import trimesh
+
+    from diffrig.mesh import mesh_from_arrays
+
+    tm = trimesh.load(str(shared_file(T_POSE)), process=False, force="mesh")
+    v, f = np.asarray(tm.vertices, float), np.asarray(tm.faces)
+    base = diffrig.rig(mesh_from_arrays(v, f, path="base.obj"), skin=None)
+    if augment == "scale":
+        v = v * 1000.0
+    elif augment == "remesh":
+        v, f = trimesh.remesh.subdivide(v, f)
+    else:
+        keep = np.random.default_rng(0).random(len(f)) > 0.02
+        f = f[keep]
+    r = diffrig.rig(mesh_from_arrays(v, f, path=f"{augment}.obj"), skin=None)
+    gap = np.linalg.norm(_landmarks(r) - _landmarks(base), axis=1) / base.mesh.height
+    assert gap.max() < 0.02, dict(zip(range(len(gap)), gap.round(4)))
+    _sides_ok(r)

@@ -238,6 +238,9 @@ def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.
     return occ.reshape(shape)
 
 
+PROBES = 4096  # grid points tested against their region's label (see inside_mask)
+
+
 def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     """Grid points with generalised winding number > 1/2.
 
@@ -261,8 +264,17 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     inside.ravel()[flat_near] = winding(flat_near)
     regions, n = ndi.label(~near)
     if n:
-        region_in = winding(first_points(regions, n))
-        inside |= np.concatenate([[False], region_in])[regions]
+        region_in = np.concatenate([[False], winding(first_points(regions, n))])
+        inside |= region_in[regions]
+        # A hole in the surface joins inside and outside into one region: probes that disagree
+        # with their region's label find such regions, which are then labelled point by point.
+        flat = regions.ravel()
+        points = np.flatnonzero(flat)
+        probes = np.random.default_rng(0).choice(points, min(len(points), PROBES), replace=False)
+        leaky = np.unique(flat[probes][winding(probes) != region_in[flat[probes]]])
+        for label in leaky:
+            own = np.flatnonzero(flat == label)
+            inside.ravel()[own] = winding(own)
     return inside
 
 
