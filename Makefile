@@ -55,8 +55,9 @@ demo: setup
 	@echo "demo output: $(DEMO_OUT)/ (rig.json, weights.npz, character.glb with one animation)"
 	@echo "to see it:   $(VENV)/bin/diffrig view $(DEMO_OUT)/character.glb"
 
+# PYTEST_ARGS: extra pytest arguments (.ci/run passes the tests its clone-path run left to do)
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # The wheel copies the viewer's page, scripts and the npm files they import (setup.py), so the npm
 # packages must be installed; built with the venv's pinned setuptools, offline.
