@@ -43,17 +43,11 @@ PINOCCHIO_LANDMARKS = {"hips": 2, "left_hip": 8, "left_knee": 9, "left_ankle": 1
 # ------------------------------------------------------------------------------------------- inputs
 
 def read_obj(path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (n, 3) and triangles (m, 3) of an OBJ file, polygons fanned, in the file's coordinates."""
-    verts, tris = [], []
-    with open(path, errors="replace") as fh:
-        for line in fh:
-            if line.startswith("v "):
-                verts.append(line.split()[1:4])
-            elif line.startswith("f "):
-                idx = [int(t.split("/")[0]) for t in line.split()[1:]]
-                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-                tris += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
-    return np.asarray(verts, np.float64).reshape(-1, 3), np.asarray(tris, np.int64).reshape(-1, 3)
+    """Vertices (n, 3) and triangles (m, 3) of a mesh file, in the file's coordinates and vertex
+    order (diffrig's own reader)."""
+    from diffrig.mesh import read_arrays
+
+    return read_arrays(str(path))
 
 
 def extents(vertices, faces) -> np.ndarray:

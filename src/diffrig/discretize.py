@@ -111,7 +111,7 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     with an inside point (its nearest inside point is the cell's diagonal), so trilinear reads of
     the first grid are exact wherever a cell has an inside corner; in the other cells every corner
     reads ≤ 0 in both grids."""
-    from .mesh import surface_queries
+    from .mesh import edge_topology, surface_queries
 
     lo, hi = vertices.min(0), vertices.max(0)
     h = float((hi - lo).max()) / resolution
@@ -122,7 +122,7 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     inside = inside_mask(v, f, origin, h, shape)
     exact = np.flatnonzero(dilate(inside, 2))
     pts = grid_points(exact, origin, h, shape)
-    shell = f if n_components(f, len(v)) < 2 else outer_faces(v, f, h)
+    shell = f if edge_topology(f, len(v))[2] < 2 else outer_faces(v, f, h)
     d2, _, closest = surface_queries(v, shell).squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
     depth = np.full(inside.size, np.float32(FAR_PLACEHOLDER * h))
@@ -178,17 +178,6 @@ def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
 def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
     """Positions (n, 3) of the grid points with these flat (C-order) indices."""
     return origin + h * np.stack(np.unravel_index(flat, shape), axis=-1)
-
-
-def n_components(faces: np.ndarray, n_vertices: int) -> int:
-    """Number of edge-connected pieces of a triangle mesh (unreferenced vertices not counted)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    n, label = connected_components(a, directed=False)
-    return int(len(np.unique(label[np.unique(faces)])))
 
 
 def outer_faces(v: np.ndarray, f: np.ndarray, h: float) -> np.ndarray:

@@ -53,6 +53,9 @@ class MeshReport:
         return d
 
 
+HEAD_DOUBT = "the head may be at -Y"  # the doubt a +Y-up guess can keep (Orientation.head_in_question)
+
+
 @dataclass(frozen=True)
 class Orientation:
     """Detected axes of the character in the input frame (indices 0=X, 1=Y, 2=Z, with sign)."""
@@ -190,7 +193,9 @@ def _parse_numbers(text: str, dtype) -> np.ndarray | None:
             return None
 
 
-def _read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
+def read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, triangles) of a mesh file as written: OBJ by `read_obj`, the rest (and the OBJ
+    files it declines) by trimesh. Raises MeshError for a file with no triangles."""
     arrays = read_obj(path) if path.lower().endswith(".obj") else None
     v, f = _read_with_trimesh(path) if arrays is None else arrays
     if len(f) == 0:
@@ -592,7 +597,7 @@ def detect_orientation(vertices: np.ndarray) -> Orientation:
         f"character appears to have up = {fmt(up, up_sign)} and forward = {fmt(fwd, fwd_sign)} "
         "(expected +Y up, facing +Z)")
     if canonical:  # the guess agrees with the file's frame: only a doubt about up remains
-        doubts = [d for d in doubts if "head" in d]
+        doubts = [d for d in doubts if d == HEAD_DOUBT]
     return Orientation((up, up_sign), (fwd, fwd_sign), canonical, msg, sure=not doubts,
                        doubts=tuple(doubts), head_evidence=float(evidence))
 
@@ -607,7 +612,6 @@ def orientation_rotation(o: Orientation) -> np.ndarray:
     return np.stack([x, up, fw])
 
 
-HEAD_DOUBT = "the head may be at -Y"
 
 
 def turned(m: Mesh, turn: np.ndarray, why: str) -> Mesh:
@@ -655,7 +659,7 @@ def load_mesh(path, *, fix_orientation: bool | None = None, repair: bool = True)
         raise MeshError(path, f"unsupported file type (expected one of {', '.join(SUPPORTED_SUFFIXES)})")
     if os.path.getsize(path) == 0:
         raise MeshError(path, "file is empty")
-    v, f = _read_arrays(path)
+    v, f = read_arrays(path)
     return mesh_from_arrays(v, f, path=path, fix_orientation=fix_orientation, repair=repair)
 
 
