@@ -27,6 +27,7 @@ to the bind pose (identity = bind pose), as diffrig's glTF writes them.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,11 +38,6 @@ EFFECTORS = ("left_wrist", "right_wrist", "left_ankle", "right_ankle")
 LIMB_ROOTS = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")  # where each effector's limb starts
 IK_JOINTS = ("left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle",
              "left_shoulder", "left_elbow", "right_shoulder", "right_elbow")
-CONTACT_SPEED = 0.05  # planted: slower than this × actor height per second ...
-CONTACT_HEIGHT = 0.02  # ... and within this × actor height of the joint's lowest height
-RAMP_S = 0.1  # contact weights ramp in and out over this many seconds
-MAX_IK_STEPS = 20
-FRAME_BUCKET = 256
 
 
 @dataclass(frozen=True)
@@ -211,6 +207,25 @@ def rest_offsets(target: Target, motion, src_of: np.ndarray) -> np.ndarray:
     return Q
 
 
+UPRIGHT_DEG = 50.0  # a clip whose hips → head line is further than this from up (median) is refused
+
+
+def check_upright(motion, maps: dict) -> None:
+    """ValueError (one line, naming the clip) unless the clip's body stands upright: the median
+    angle of its hips → head line to +Y over the clip is at most UPRIGHT_DEG."""
+    src = maps["source"]
+    if src["hips"] is None or src["head"] is None:
+        return
+    pos, _ = motion.global_pose()
+    d = pos[:, motion.names.index(src["head"])] - pos[:, motion.names.index(src["hips"])]
+    cos = d[:, 1] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    angle = float(np.degrees(np.arccos(np.clip(np.median(cos), -1.0, 1.0))))
+    if angle > UPRIGHT_DEG:
+        name = os.path.basename(getattr(motion, "source", "") or "") or "the clip"
+        raise ValueError(f"{name}: not an upright humanoid clip (its hips → head line is {angle:.0f}° from up; "
+                         "a quadruped, or a wrong up axis: give it with --up)")
+
+
 def leg_ratio(target: Target, motion, maps: dict) -> float:
     """Target leg length / source leg length (target units per metre), both legs averaged; the
     standing heights' ratio when no leg is mapped."""
@@ -299,163 +314,129 @@ def effector_goals(target: Target, motion, maps: dict) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------- contacts
 def contacts(motion, maps: dict) -> np.ndarray:
-    """(F, 4) whether each source foot joint of FEET is planted (see the module docstring)."""
+    """(F, 4) whether each source foot joint of FEET is planted (`contacts.planted`)."""
+    from .contacts import planted
+
     pos, _ = motion.global_pose()
-    h = motion.height
-    fps = 1.0 / motion.frame_time
     out = np.zeros((len(pos), len(FEET)), bool)
-    for c, name in enumerate(FEET):
-        s = maps["source"][name]
-        if s is None:
-            continue
-        x = pos[:, motion.names.index(s)]
-        v = np.zeros(len(x))
-        if len(x) > 1:
-            d = np.linalg.norm(np.diff(x[:, [0, 2]], axis=0), axis=1) * fps
-            v = np.r_[d[0], 0.5 * (d[1:] + d[:-1]), d[-1]] if len(d) > 1 else np.r_[d, d]
-        low = np.percentile(x[:, 1], 2.0)
-        out[:, c] = (x[:, 1] <= low + CONTACT_HEIGHT * h) & (v < CONTACT_SPEED * h)
-    return out
-
-
-def _ramped(mask: np.ndarray, n: int) -> np.ndarray:
-    """Contact weights in [0, 1]: 1 inside a contact, falling linearly to 0 over n frames at its ends."""
-    w = mask.astype(float)
-    if n <= 0:
-        return w
-    out = np.zeros_like(w)
-    for c in range(w.shape[1]):
-        # distance (in frames) to the nearest frame outside the contact, capped at n
-        d = np.full(len(w), n, float)
-        inside = mask[:, c]
-        last = -np.inf
-        for t in range(len(w)):
-            last = t if not inside[t] else last
-            d[t] = min(d[t], t - last)
-        last = np.inf
-        for t in range(len(w) - 1, -1, -1):
-            last = t if not inside[t] else last
-            d[t] = min(d[t], last - t)
-        out[:, c] = np.where(inside, np.minimum(d, n) / n, 0.0)
-    return out
-
-
-def anchors(positions: np.ndarray, mask: np.ndarray, foot_idx, floor_min) -> np.ndarray:
-    """(F, 4, 3) where each planted foot joint should stay: the mean of its transferred positions
-    over the contact, no lower than its floor clearance."""
-    F = len(positions)
-    out = positions[:, foot_idx].copy()
-    for c in range(mask.shape[1]):
-        t = 0
-        while t < F:
-            if not mask[t, c]:
-                t += 1
-                continue
-            e = t
-            while e < F and mask[e, c]:
-                e += 1
-            a = positions[t:e, foot_idx[c]].mean(axis=0)
-            a[1] = max(a[1], floor_min[c])
-            out[t:e, c] = a
-            t = e
+    have = [c for c, n in enumerate(FEET) if maps["source"][n] is not None]
+    if have:
+        idx = [motion.names.index(maps["source"][FEET[c]]) for c in have]
+        out[:, have] = planted(pos[:, idx], motion.frame_time, motion.height)
     return out
 
 
 # ----------------------------------------------------------------------------------------- IK
-def _rotvec_matrix(w):
-    """Rodrigues for rotation vectors (..., 3), smooth at 0."""
-    import jax.numpy as jnp
-
-    th2 = jnp.sum(w * w, -1)[..., None, None]
-    th = jnp.sqrt(th2 + 1e-20)
-    small = th2 < 1e-8
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-20))
-    K = jnp.zeros(w.shape[:-1] + (3, 3))
-    K = K.at[..., 0, 1].set(-w[..., 2]).at[..., 0, 2].set(w[..., 1]).at[..., 1, 2].set(-w[..., 0])
-    K = K - jnp.swapaxes(K, -1, -2)
-    return jnp.eye(3) + a * K + b * (K @ K)
+def _chain_length(target: Target, names) -> float:
+    """Sum of the bone lengths from names[0] down to names[-1] (through any joints between)."""
+    i, stop, n = target.names.index(names[-1]), target.names.index(names[0]), 0.0
+    while i != stop and i >= 0:
+        n += float(np.linalg.norm(target.offsets[i]))
+        i = target.parents[i]
+    return n
 
 
-def ik_residuals(y, args):
-    """Residuals of one frame. y: {"rot": (n_ik, 3) rotation increments, "root": (3,) root offset}.
+def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: bool = False):
+    """Step 3: feet held at their contacts, hands and feet on their scaled source paths, all above
+    the floor. Returns refined (L, root, info)."""
+    from . import contacts as C
+    from . import ik
+    from .bvh import forward_kinematics_np as fk
 
-    args: parents (static, closed over), offsets (J, 3), rotations (J, 3, 3) transferred, root (3,),
-    ik (n_ik,) joint indices, feet (4,), anchor (4, 3), contact (4,) weights, floor_joints (k,),
-    floor_min (k,), effectors (e,), limb_roots (e,), effector_goal (e, 3): each effector's wanted
-    offset from its limb root; weights (5,): contact, floor, effector, rotation prior, root prior;
-    scale: target height (residuals are in units of it)."""
-    import jax.numpy as jnp
-
-    from .fk import forward_kinematics
-
-    R = args["rotations"].at[args["ik"]].set(args["rotations"][args["ik"]] @ _rotvec_matrix(y["rot"]))
-    x, _ = forward_kinematics(args["parents"], args["offsets"], R, args["root"] + y["root"])
-    w = args["weights"]
-    h = args["scale"]
-    contact = (w[0] * args["contact"][:, None] * (x[args["feet"]] - args["anchor"]) / h).ravel()
-    floor = w[1] * jnp.maximum(args["floor_min"] - x[args["floor_joints"], 1], 0.0) / h
-    reach = x[args["effectors"]] - x[args["limb_roots"]]
-    eff = (w[2] * (reach - args["effector_goal"]) / h).ravel()
-    return jnp.concatenate([contact, floor, eff, w[3] * y["rot"].ravel(), w[4] * y["root"] / h])
-
-
-_SOLVERS: dict = {}
-
-
-def _ik_solver(parents: tuple):
-    """A jitted, frame-vmapped Levenberg–Marquardt solve of `ik_residuals` (cached per skeleton)."""
-    if parents not in _SOLVERS:
-        import equinox as eqx
-        import jax
-        import optimistix as optx
-
-        def fn(y, args):
-            return ik_residuals(y, {**args, "parents": parents})
-
-        def one(y0, args):
-            sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-4, atol=1e-5), y0, args,
-                                     max_steps=MAX_IK_STEPS, throw=False)
-            return sol.value, sol.stats["num_steps"]
-
-        per_frame = ("rotations", "root", "anchor", "contact", "effector_goal")
-
-        @eqx.filter_jit
-        def solve(y0, args):
-            axes = {k: (0 if k in per_frame else None) for k in args}
-            return jax.vmap(one, in_axes=(0, axes))(y0, args)
-
-        _SOLVERS[parents] = solve
-    return _SOLVERS[parents]
-
-
-def solve_ik(target: Target, L, root, goals: dict, weights=(10.0, 10.0, 1.0, 0.3, 0.3)):
-    """Step 3: the IK per frame. goals: ik (joints to adjust), feet/anchor/contact, floor_joints/
-    floor_min, effectors/limb_roots/effector_goal (numpy). Returns refined (L, root, steps)."""
-    import jax.numpy as jnp
-
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    i32 = lambda a: jnp.asarray(a, jnp.int32)
-    ik = i32(goals["ik"])
-    args = {"offsets": f32(target.offsets), "rotations": f32(L), "root": f32(root), "ik": ik,
-            "feet": i32(goals["feet"]), "anchor": f32(goals["anchor"]), "contact": f32(goals["contact"]),
-            "floor_joints": i32(goals["floor_joints"]), "floor_min": f32(goals["floor_min"]),
-            "effectors": i32(goals["effectors"]), "limb_roots": i32(goals["limb_roots"]),
-            "effector_goal": f32(goals["effector_goal"]),
-            "weights": f32(weights), "scale": f32(target.height)}
-    F = len(root)
-    Fp = -(-F // FRAME_BUCKET) * FRAME_BUCKET  # padded, so that clips of similar length share a compilation
-    for k in ("rotations", "root", "anchor", "contact", "effector_goal"):
-        a = args[k]
-        args[k] = jnp.concatenate([a, jnp.repeat(a[-1:], Fp - F, axis=0)])
-    y0 = {"rot": jnp.zeros((Fp, len(ik), 3), jnp.float32), "root": jnp.zeros((Fp, 3), jnp.float32)}
-    y, steps = _ik_solver(tuple(int(p) for p in target.parents))(y0, args)
-    y = {k: v[:F] for k, v in y.items()}
-    steps = steps[:F]
-    R = np.asarray(_rotvec_matrix(y["rot"]), np.float64)
-    L = L.copy()
-    L[:, np.asarray(ik)] = L[:, np.asarray(ik)] @ R
-    return L, root + np.asarray(y["root"], np.float64), np.asarray(steps)
+    tgt, src = maps["target"], maps["source"]
+    have = lambda n: n in tgt and src[n] is not None
+    J = lambda n: target.names.index(tgt[n])
+    dt = motion.frame_time
+    L, root = L.copy(), root.copy()
+    x, G = fk(target.parents, target.offsets, L, root)
+    goals_eff = effector_goals(target, motion, maps)
+    clearance = lambda j: target.floor + 0.9 * (target.positions[j, 1] - target.floor)
+    hold = C.close_gaps(planted, int(round(C.GAP_S / dt)))
+    weight = np.zeros(hold.shape) if in_place else C.hold_weights(hold, dt)
+    legs = []
+    for side in ("left_", "right_"):
+        if not all(have(side + n) for n in ("hip", "knee", "ankle")):
+            continue
+        hip, knee, ankle = J(side + "hip"), J(side + "knee"), J(side + "ankle")
+        e = EFFECTORS.index(side + "ankle")
+        free_a = x[:, hip] + goals_eff[:, e]
+        ca, ct = FEET.index(side + "ankle"), FEET.index(side + "toe")
+        toe = J(side + "toe") if side + "toe" in tgt else None
+        end = J(side + "toe_end") if side + "toe_end" in tgt else None
+        if toe is None:
+            ga = free_a + weight[:, ca, None] * C.hold_offsets(free_a[:, None], hold[:, [ca]],
+                                                               [clearance(ankle)])[:, 0]
+            ga[:, 1] = np.maximum(ga[:, 1], clearance(ankle))
+            gt = None
+        else:
+            free_t = free_a + (x[:, toe] - x[:, ankle])
+            free = np.stack([free_a, free_t], 1)
+            wt = weight[:, ct] if src[side + "toe"] is not None else np.zeros(len(x))
+            length = float(np.linalg.norm(x[0, toe] - x[0, ankle]))
+            off_a = C.hold_offsets(free[:, :1], hold[:, [ca]], [clearance(ankle)])[:, 0]
+            off_t = C.hold_offsets(free[:, 1:], hold[:, [ct]], [clearance(toe)],
+                                   pivot=(free_a + off_a, hold[:, ca], length))[:, 0]
+            ga, gt = C.foot_goals(free_a, free_t, weight[:, ca], wt, off_a, off_t, length, clearance(ankle),
+                                  clearance(toe))
+        w_hold = np.maximum(weight[:, ca], wt) if toe is not None else weight[:, ca]
+        legs.append(dict(side=side, joints=(hip, knee, ankle, toe, end), ga=ga, gt=gt, w=w_hold,
+                         length=_chain_length(target, (tgt[side + "hip"], tgt[side + "ankle"]))))
+    info = {}
+    if legs:  # lower the root where a leg cannot reach its goal
+        drop = ik.lower_root(np.stack([x[:, lg["joints"][0]] for lg in legs], 1),
+                             np.stack([lg["ga"] for lg in legs], 1), [lg["length"] for lg in legs],
+                             np.stack([lg["w"] for lg in legs], 1), dt, C.RAMP_S)
+        if in_place:
+            drop[:] = 0.0
+        root[:, 1] -= drop
+        x = x - drop[:, None, None] * np.array([0.0, 1.0, 0.0])
+        info["root_drop_max"] = float(drop.max() / target.height)
+    for lg in legs:
+        hip, knee, ankle, toe, end = lg["joints"]
+        chain = [hip, knee, ankle] + ([toe] if lg["gt"] is not None else [])
+        tip = lg["gt"] is not None and end is not None
+        D = ik.two_bone(x[:, chain + ([end] if tip else [])], G[:, chain], lg["ga"], np.array([0.0, 0.0, -1.0]),
+                        lg["gt"], clearance(end) + ik.FLOOR_MARGIN * target.height if tip else None)
+        for i, j in enumerate(chain):
+            L[:, j] = L[:, j] @ D[:, i]
+    for side in ("left_", "right_"):
+        e = EFFECTORS.index(side + "wrist")
+        if not all(have(side + n) for n in ("shoulder", "elbow", "wrist")):
+            continue
+        sh, el, wr = J(side + "shoulder"), J(side + "elbow"), J(side + "wrist")
+        D = ik.two_bone(x[:, [sh, el, wr]], G[:, [sh, el, wr]], x[:, sh] + goals_eff[:, e],
+                        np.array([0.0, 0.0, 1.0]), None)
+        for i, j in enumerate((sh, el)):
+            L[:, j] = L[:, j] @ D[:, i]
+    full = [lg for lg in legs if lg["gt"] is not None and lg["joints"][4] is not None]
+    if full:  # the Gauss–Newton polish of each leg (floor under the toe end, goals out of reach)
+        x, G = fk(target.parents, target.offsets, L, root)
+        data = {k: [] for k in ("G0", "C", "d", "P", "goal", "floor")}
+        for lg in full:
+            js = list(lg["joints"])
+            Gc, xc = G[:, js], x[:, js]
+            data["G0"].append(Gc[:, 0])
+            data["C"].append(np.swapaxes(Gc[:, :3], -1, -2) @ Gc[:, 1:4])
+            data["d"].append(np.einsum("fiba,fib->fia", Gc[:, :4], xc[:, 1:] - xc[:, :4]))
+            data["P"].append(xc[:, 0])
+            data["goal"].append(np.stack([lg["ga"], lg["gt"]], 1))
+            data["floor"].append(np.broadcast_to([clearance(j) for j in js[2:]], (len(x), 3)))
+        y = ik.polish_legs({k: np.concatenate(v) for k, v in data.items()}, target.height)
+        F = len(x)
+        for n, lg in enumerate(full):
+            R = ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
+            for i, j in enumerate(lg["joints"][:4]):
+                L[:, j] = L[:, j] @ R[:, i]
+    # what is still under the floor (a leg the clip does not map, a foot out of reach) lifts the root
+    floor_joints = [target.names.index(tgt[n]) for n in FLOOR_JOINTS if n in tgt]
+    if floor_joints:
+        x, _ = fk(target.parents, target.offsets, L, root)
+        deficit = (target.floor - x[:, floor_joints, 1]).max(axis=1)
+        lift = ik.envelope(np.where(deficit > 0, deficit + 1e-4 * target.height, 0.0), dt, C.RAMP_S)
+        root[:, 1] += lift
+        info["root_lift_max"] = float(lift.max() / target.height)
+    info["ik"] = "two-bone + gauss-newton" if full else "two-bone"
+    return L, root, info
 
 
 # ----------------------------------------------------------------------------------------- the whole
@@ -465,45 +446,21 @@ def retarget(target: Target, motion, *, name: str | None = None, user_map=None, 
 
     method: "full" (rest alignment + IK), "rotation" (rest-aligned rotation copy, no IK) or "naive"
     (the seed app: local rotations copied by name, root path scaled by height)."""
-    import os
-
-    from .bvh import forward_kinematics_np
-
     if method not in ("full", "rotation", "naive"):
         raise ValueError(f"unknown retargeting method '{method}' (full, rotation or naive)")
     src_of, maps = correspondence(target, motion, user_map)
+    check_upright(motion, maps)
     L, root, info = transfer(target, motion, src_of, maps, in_place=in_place, rest_align=method != "naive")
     planted = contacts(motion, maps)
     info.update({"method": method, "mapped": int((src_of >= 0).sum()),
                  "missing": list(maps["source"].missing), "ignored": list(maps["source"].ignored),
                  "convention": maps["source"].convention, "in_place": in_place})
-    tgt = maps["target"]
-    src = maps["source"]
-    have = lambda n: n in tgt and src[n] is not None
-    foot_c = [c for c, n in enumerate(FEET) if have(n)]
-    eff_e = [e for e, (a, b) in enumerate(zip(EFFECTORS, LIMB_ROOTS)) if have(a) and have(b)]
-    if method == "full" and foot_c:
-        idx = lambda names: [target.names.index(tgt[n]) for n in names]
-        x = forward_kinematics_np(target.parents, target.offsets, L, root)[0]
-        feet = idx([FEET[c] for c in foot_c])
-        floor_joints = idx([n for n in FLOOR_JOINTS if n in tgt])
-        floor_min = target.floor + 0.9 * (target.positions[floor_joints, 1] - target.floor)
-        foot_floor = target.floor + 0.9 * (target.positions[feet, 1] - target.floor)
-        mask = planted[:, foot_c]
-        weight = _ramped(mask, max(1, int(round(RAMP_S / motion.frame_time))))
-        if in_place:
-            weight[:] = 0.0  # the feet slide with the ground when the hips are locked
-        goals = {"feet": feet, "anchor": anchors(x, mask, feet, foot_floor), "contact": weight,
-                 "floor_joints": floor_joints, "floor_min": floor_min,
-                 "effectors": idx([EFFECTORS[e] for e in eff_e]),
-                 "limb_roots": idx([LIMB_ROOTS[e] for e in eff_e]),
-                 "effector_goal": effector_goals(target, motion, maps)[:, eff_e],
-                 "ik": idx([n for n in IK_JOINTS if n in tgt])}
-        L, root, steps = solve_ik(target, L, root, goals)
+    if method == "full":
+        L, root, ik_info = solve_ik(target, motion, maps, L, root, planted, in_place=in_place)
         if in_place:
             root[:, [0, 2]] = target.positions[0, [0, 2]]
-        info["ik_steps_mean"] = float(np.mean(steps))
-    elif method == "full":
-        info["ik"] = "skipped: no foot joint of the target maps to the clip"
+        info.update(ik_info)
+        if not any(n in maps["target"] and maps["source"][n] is not None for n in FEET):
+            info["ik"] = "no foot joint of the target maps to the clip: floor only"
     name = name or os.path.splitext(os.path.basename(getattr(motion, "source", "") or "clip"))[0]
     return Retargeted(name, target.names, target.parents, L, root, motion.frame_time, planted, info)
