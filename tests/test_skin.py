@@ -35,9 +35,10 @@ def tube(length=2.0, radius=0.2, rings=41, segments=16, x0=0.0, y0=0.0):
     return v, np.array(f)
 
 
-def bar_skeleton(x0=0.0, y0=0.0, length=2.0):
+def bar_skeleton(x0=0.0, y0=0.0, length=2.0, tip="tip_end"):
+    """root → mid → tip; the tip is a tail (no weight of its own) unless named otherwise."""
     pos = np.array([[x0 + 0.05, y0, 0], [x0 + length / 2, y0, 0], [x0 + length - 0.05, y0, 0]])
-    return Skeleton(("root", "mid", "tip"), (-1, 0, 1), pos)
+    return Skeleton(("root", "mid", tip), (-1, 0, 1), pos)
 
 
 @pytest.fixture(scope="module")
@@ -67,13 +68,34 @@ def test_laplacian_properties(small_mesh_path):
 
 
 # ----------------------------------------------------------------------------------------- bone heat
+def test_leaf_that_is_not_a_tail_owns_the_end_of_its_limb():
+    """A leaf joint heads a bone the joint tree does not record (a foot, a finger tip): it takes the
+    part of the mesh beyond it, along its parent bone, where a tail (`*_end`) takes nothing."""
+    v, f = tube()
+    mesh = mesh_from_arrays(v, f, path="<bar>", repair=False)
+    sk = bar_skeleton(tip="tip")
+    sk = Skeleton(sk.names, sk.parents, sk.positions * [[0.8, 1, 1]])  # tip at x = 1.56, inside
+    W = skin(mesh, sk, "heat").for_input(mesh)
+    xin = mesh.to_input(mesh.vertices)[mesh.input_to_vertex][:, 0]
+    assert W[xin > 1.8, 2].min() > 0.9 and W[xin < 1.2, 2].max() < 0.1
+    tail = skin(mesh, Skeleton(("root", "mid", "tip_end"), sk.parents, sk.positions), "heat").for_input(mesh)
+    assert tail[:, 2].max() == 0 and tail[xin > 1.8, 1].min() > 0.9
+
+
+def test_tail_names():
+    from diffrig.skin.bones import is_tail
+
+    assert [is_tail(n) for n in ("Head_end", "HeadTop_End", "LeftToe.end", "toe_end", "END")] == [True] * 5
+    assert [is_tail(n) for n in ("Bend", "legend", "Foot.L", "Head.tip", "head_leaf")] == [False] * 5
+
+
 def test_bar_of_two_bones_bends_correctly(bar):
     mesh, sk = bar
     w = skin(mesh, sk, "heat")
     W = w.for_input(mesh)
     xin = mesh.to_input(mesh.vertices)[mesh.input_to_vertex][:, 0]
     assert np.allclose(W.sum(1), 1, atol=1e-5) and W.min() >= 0
-    assert np.all(W[:, 2] == 0), "the tip is a leaf on the surface: it owns no bone"
+    assert np.all(W[:, 2] == 0), "the tip is a tail (named *_end): it owns no bone"
     assert w.diagnostics["fallback_components"] == [] and w.diagnostics["vertices_without_visible_bone"] < 40
     near_root, near_tip, middle = xin < 0.6, xin > 1.4, np.abs(xin - 1.0) < 0.03
     assert W[near_root, 0].min() > 0.9 and W[near_tip, 1].min() > 0.9
@@ -119,7 +141,7 @@ def test_several_components_and_holes_do_not_fail():
     f = np.concatenate([f1, f2 + len(v1), f3 + len(v1) + len(v2)])
     mesh = mesh_from_arrays(v, f, path="<parts>", repair=False)
     pos = np.array([[0.05, 0.0, 0], [1.0, 0, 0], [1.95, 0, 0], [0.05, 1.0, 0], [1.95, 1.0, 0]])
-    sk = Skeleton(("a", "b", "c", "d", "e"), (-1, 0, 1, 0, 3), pos)
+    sk = Skeleton(("a", "b", "c_end", "d", "e_end"), (-1, 0, 1, 0, 3), pos)  # leaves are tails
     w = skin(mesh, sk, "heat")
     assert w.diagnostics["components"] == 3
     assert len(w.diagnostics["fallback_components"]) == 1  # the ball

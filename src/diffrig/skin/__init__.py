@@ -99,7 +99,7 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     v, f = mesh.vertices, mesh.faces
     if method == "nearest":
         return Weights(nearest_joint(v, p), skeleton.names, "nearest", {"method": "nearest"})
-    bones = skin_bones(skeleton.parents, p, v, f)
+    bones = skin_bones(skeleton.parents, p, v, f, skeleton.names)
     depth_at, tol = visibility_field(v, f, grid=grid)
     w, diag = bone_heat(v, f, bones, len(skeleton), depth_at, tol, heat=heat, operators=operators)
     diag["leaf_extensions"] = [skeleton.names[j] for j in bones.owner[bones.extension]]

@@ -2,10 +2,16 @@
 
 A weight on joint J means "moves with J's transform", which is what rotates the bone(s) leaving J
 (glTF's convention, and the RigNet rigs' in ../shared/data). So each joint owns one segment per
-child: J → child (zero-length segments, e.g. CMU's Hips → LHipJoint, are points). A leaf joint that
-lies well inside the mesh (CesiumMan's last neck joint is the whole head, its hands and feet too) gets
-a segment of its own, from the leaf along its parent's direction to where that ray leaves the mesh,
-when that is more than a quarter of the parent bone; a leaf on (or just under) the surface (MakeHuman's `*_end` tails, diffrig's own end joints) is a tail and owns nothing.
+child: J → child (zero-length segments, e.g. CMU's Hips → LHipJoint, are points).
+
+A leaf joint is the head of a bone whose tail the joint tree does not record (Blender's bones have
+tails, glTF's and RigNet's joints do not), and artists weight it: a game character's whole foot, a
+finger tip, a robot's lower leg, CesiumMan's head. So every leaf owns a segment from itself along its
+parent bone's direction, as long as the parent bone at most, and ending where that ray leaves the
+mesh (a point where the leaf lies outside). The exception is a tail, a leaf that only marks where
+its parent bone ends and carries no weight of its own, named so by every convention that has them
+(MakeHuman's and Blender's `*_end`, Mixamo's `HeadTop_End`, BVH's End Site, diffrig's `head_end`):
+a leaf whose name ends in `end` after a separator or as a capitalised word owns nothing.
 
 A joint well outside the mesh is a control, not a deforming joint (game rigs' root at the floor, IK
 targets and pole vectors, Blender's MASTER bone): no segment starts or ends at it, so it takes no
@@ -15,6 +21,7 @@ be outside (a skeleton in another frame), all segments are kept.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,16 +54,22 @@ def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np
     return t[first]
 
 
-def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
-               tail_depth: float = 0.008, control_depth: float = 0.01) -> Bones:
+TAIL = re.compile(r"([_.\-\s]end|End|END)$")  # the name of a leaf that marks a bone's end
+
+
+def is_tail(name: str) -> bool:
+    """Whether a leaf named so only marks its parent bone's end (see the module docstring)."""
+    return bool(TAIL.search(str(name)))
+
+
+def skin_bones(parents, positions, vertices, faces, names=None, *, leaf_length: float = 1.0,
+               control_depth: float = 0.01) -> Bones:
     """Segments for skinning a joint tree posed at `positions` inside the mesh (same frame).
 
-    leaf_depth: a leaf inside the mesh owns an extension segment when the ray from it along its
-    parent bone's direction stays inside for more than this fraction of the parent bone's length;
-    tail_depth: a leaf closer to the surface than this fraction of the mesh's largest extent is a
-    tail (MakeHuman's ends lie ≤ 0.61 % deep, mh_base's thumb tips the deepest; CesiumMan's weighted
-    leaves ≥ 1.08 %); control_depth: a joint outside the mesh by more than this fraction of its
-    largest extent is a control (see the module docstring).
+    names: the joints' names, which tell tails (no segment) from weighted leaves (without names no
+    leaf is a tail); leaf_length: a leaf's segment is at most this many times its parent bone's
+    length; control_depth: a joint outside the mesh by more than this fraction of its largest extent
+    is a control (see the module docstring).
     """
     from ..mesh import surface_queries
 
@@ -72,27 +85,22 @@ def skin_bones(parents, positions, vertices, faces, *, leaf_depth: float = 0.25,
     start, end, owner = [pos[parents[child]]], [pos[child]], [parents[child]]
     leaves = np.setdiff1d(np.arange(len(pos)), parents[child])
     leaves = leaves[(parents[leaves] >= 0) & ~control[leaves]]
-    keep = np.zeros(0, np.int64)
-    tips = np.zeros((0, 3))
+    if names is not None:
+        leaves = np.array([j for j in leaves if not is_tail(names[j])], np.int64)
+    tips = pos[leaves].copy()
     if len(leaves):
         bone = pos[leaves] - pos[parents[leaves]]
         length = np.linalg.norm(bone, axis=1)
-        q = np.ascontiguousarray(pos[leaves])
-        queries = surface_queries(v, f)
-        inside = queries.inside(q)
-        depth = np.sqrt(queries.squared_distance(q)[0])
-        extent = float(np.ptp(v, axis=0).max())
-        ok = inside & (length > 0) & (depth > tail_depth * extent)
-        u = bone[ok] / length[ok, None]
-        t = _ray_exits(v, f, pos[leaves[ok]], u, extent)
-        far = t > leaf_depth * length[ok]
-        keep = leaves[ok][far]
-        tips = pos[keep] + t[far, None] * u[far]
-    start.append(pos[keep])
+        inside = surface_queries(v, f).inside(np.ascontiguousarray(pos[leaves])) & (length > 0)
+        if inside.any():
+            u = bone[inside] / length[inside, None]
+            t = _ray_exits(v, f, pos[leaves[inside]], u, float(np.ptp(v, axis=0).max()))
+            tips[inside] += np.minimum(t, leaf_length * length[inside])[:, None] * u
+    start.append(pos[leaves])
     end.append(tips)
-    owner.append(keep)
+    owner.append(leaves)
     return Bones(np.concatenate(start), np.concatenate(end), np.concatenate(owner),
-                 np.r_[np.zeros(len(child), bool), np.ones(len(keep), bool)])
+                 np.r_[np.zeros(len(child), bool), np.ones(len(leaves), bool)])
 
 
 def controls(positions, vertices, faces, depth: float) -> np.ndarray:
