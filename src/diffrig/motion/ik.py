@@ -10,13 +10,15 @@ batched Gauss–Newton polish of each leg in JAX.
 3. `polish_legs`: per frame and leg, a least-squares problem (`leg_residuals`, a pure function of
    the increments and the frame's data) over hip, knee, ankle and toe increments from the analytic
    pose: ankle and toe at their goals, ankle, toe and toe end above the floor, small increments.
-   It only has work where the analytic pose left something (a toe end under the floor, a goal out
-   of reach). Solved by a few Gauss–Newton steps written here rather than optimistix: the problem
+   It only has work where the analytic pose left something (a goal out of reach, a foot the floor
+   and its goal pull apart), and only those leg-frames are solved. Solved by a few Gauss–Newton steps written here rather than optimistix: the problem
    is tiny (12 unknowns), and a fixed-step loop traces and compiles in a fraction of the time of
    optimistix's Levenberg–Marquardt, which matters to a fresh `diffrig animate`.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
@@ -25,7 +27,8 @@ GN_STEPS = 4
 GN_DAMPING = 1e-4
 CHUNK = 256  # frames × legs per compiled call (fixed, so no clip length compiles anew)
 WEIGHTS = (10.0, 30.0, 0.3)  # goal, floor, increment size
-FLOOR_MARGIN = 0.002  # the polish keeps joints this × height above their floor clearance
+FLOOR_MARGIN = 0.002  # the analytic toe turn keeps the toe end this × height above its clearance
+POLISH_TOL = 1e-4  # leg-frames whose goals or floor the analytic pose misses by more (× height) are polished
 
 
 # ------------------------------------------------------------------------------------ numpy rotations
@@ -182,7 +185,7 @@ def leg_residuals(y, args):
     x = leg_positions(y, args)
     w, h = args["w"], args["h"]
     goal = (w[0] * (x[2:4] - args["goal"]) / h).ravel()
-    floor = w[1] * jnp.maximum(args["floor"] + FLOOR_MARGIN * h - x[2:5, 1], 0.0) / h
+    floor = w[1] * jnp.maximum(args["floor"] - x[2:5, 1], 0.0) / h
     return jnp.concatenate([goal, floor, w[2] * y.ravel()])
 
 
@@ -204,30 +207,80 @@ def _gauss_newton(fn, y0, args, steps: int):
 
 
 _POLISH: dict = {}
+AOT_ENV = "DIFFRIG_AOT_CACHE"  # a folder for an exported copy of the polish (the CLI sets it)
+
+
+def _solve_chunk(args):
+    """`_gauss_newton` on `leg_residuals` for CHUNK leg-frames (vmapped), from zero increments."""
+    import jax
+    import jax.numpy as jnp
+
+    def one(a):
+        return _gauss_newton(leg_residuals, jnp.zeros((4, 3), a["P"].dtype), {**a, "w": args["w"], "h": args["h"]},
+                             GN_STEPS)
+
+    return jax.vmap(one)({k: v for k, v in args.items() if k not in ("w", "h")})
+
+
+def _spec():
+    import jax
+    import jax.numpy as jnp
+
+    shapes = {"G0": (CHUNK, 3, 3), "C": (CHUNK, 3, 3, 3), "d": (CHUNK, 4, 3), "P": (CHUNK, 3),
+              "goal": (CHUNK, 2, 3), "floor": (CHUNK, 3), "w": (3,), "h": ()}
+    return {k: jax.ShapeDtypeStruct(v, jnp.float32) for k, v in shapes.items()}
+
+
+def _exported(folder: str):
+    """The polish through a jax.export copy in `folder` (made there on first use): a fresh process
+    then skips tracing it, and the persistent compilation cache skips compiling it. The copy is
+    keyed by this file and the jax / jaxlib versions, and serves only the machine that made it."""
+    import hashlib
+    import re
+    from pathlib import Path
+
+    import jax
+    import jaxlib
+
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(f"jax={jax.__version__};jaxlib={jaxlib.__version__};{jax.default_backend()}".encode())
+    path = Path(folder) / f"legpolish-{h.hexdigest()[:24]}.jaxexport"
+    if path.exists():
+        blob = path.read_bytes()
+    else:
+        fn = jax.jit(_solve_chunk)
+        spec = _spec()
+        targets = set(re.findall(r"custom_call @([A-Za-z0-9_.]+)", fn.lower(spec).as_text()))
+        checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in sorted(targets)]
+        blob = jax.export.export(fn, disabled_checks=checks)(spec).serialize()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+    return jax.jit(jax.export.deserialize(bytearray(blob)).call)
 
 
 def _polisher():
+    """The compiled chunk solve: the exported copy where AOT_ENV names a folder, else jitted."""
     if "fn" not in _POLISH:
         import jax
 
-        def solve(args):
-            one = lambda a: _gauss_newton(leg_residuals, jax.numpy.zeros((4, 3), a["P"].dtype),
-                                          {**a, "w": args["w"], "h": args["h"]}, GN_STEPS)
-            per = {k: v for k, v in args.items() if k not in ("w", "h")}
-            return jax.vmap(one)(per)
-
-        _POLISH["fn"] = jax.jit(solve)
+        fn = None
+        if os.environ.get(AOT_ENV):
+            try:
+                fn = _exported(os.environ[AOT_ENV])
+            except Exception:  # noqa: BLE001 - any failure falls back to the jitted solve
+                fn = None
+        _POLISH["fn"] = fn or jax.jit(_solve_chunk)
     return _POLISH["fn"]
 
 
 def polish_legs(data: dict, height: float) -> np.ndarray:
     """(N, 4, 3) rotation vector increments for N leg-frames. data: numpy arrays with a leading N:
     G0, C, d, P, goal, floor (see `leg_residuals`). Solved CHUNK leg-frames per call."""
-    import jax.numpy as jnp
-
     N = len(data["P"])
     solve = _polisher()
-    consts = {"w": jnp.asarray(WEIGHTS, jnp.float32), "h": jnp.float32(height)}
+    consts = {"w": np.asarray(WEIGHTS, np.float32), "h": np.float32(height)}
     out = np.empty((N, 4, 3))
     for s in range(0, N, CHUNK):
         e = min(s + CHUNK, N)
@@ -236,7 +289,7 @@ def polish_legs(data: dict, height: float) -> np.ndarray:
             v = np.asarray(v[s:e], np.float32)
             if e - s < CHUNK:
                 v = np.concatenate([v, np.repeat(v[-1:], CHUNK - (e - s), axis=0)])
-            chunk[k] = jnp.asarray(v)
+            chunk[k] = v
         out[s:e] = np.asarray(solve({**chunk, **consts}))[: e - s]
     return out
 

@@ -210,13 +210,14 @@ def rest_offsets(target: Target, motion, src_of: np.ndarray) -> np.ndarray:
 UPRIGHT_DEG = 50.0  # a clip whose hips → head line is further than this from up (median) is refused
 
 
-def check_upright(motion, maps: dict) -> None:
+def check_upright(motion, maps: dict, pose=None) -> None:
     """ValueError (one line, naming the clip) unless the clip's body stands upright: the median
-    angle of its hips → head line to +Y over the clip is at most UPRIGHT_DEG."""
+    angle of its hips → head line to +Y over the clip is at most UPRIGHT_DEG. pose:
+    `motion.global_pose()` if known."""
     src = maps["source"]
     if src["hips"] is None or src["head"] is None:
         return
-    pos, _ = motion.global_pose()
+    pos, _ = pose or motion.global_pose()
     d = pos[:, motion.names.index(src["head"])] - pos[:, motion.names.index(src["hips"])]
     cos = d[:, 1] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
     angle = float(np.degrees(np.arccos(np.clip(np.median(cos), -1.0, 1.0))))
@@ -243,12 +244,12 @@ def source_floor(positions, foot_idx) -> float:
 
 # ----------------------------------------------------------------------------------------- transfer
 def transfer(target: Target, motion, src_of: np.ndarray, maps: dict, *, in_place: bool = False,
-             rest_align: bool = True):
+             rest_align: bool = True, pose=None):
     """Step 1: local rotations (F, J, 3, 3) and root positions (F, 3) of the target.
 
     rest_align=False gives the seed app's copy instead: each target joint takes its source joint's
-    LOCAL rotation as it is (no rest offsets)."""
-    pos_s, rot_s = motion.global_pose()
+    LOCAL rotation as it is (no rest offsets). pose: `motion.global_pose()` if known."""
+    pos_s, rot_s = pose or motion.global_pose()
     F, J = len(pos_s), len(target.names)
     G = np.empty((F, J, 3, 3))
     L = np.empty((F, J, 3, 3))
@@ -296,11 +297,11 @@ def limb_ratio(target: Target, motion, maps: dict, root: str, end: str) -> float
     return lt / max(ls, 1e-12)
 
 
-def effector_goals(target: Target, motion, maps: dict) -> np.ndarray:
+def effector_goals(target: Target, motion, maps: dict, pose=None) -> np.ndarray:
     """(F, 4, 3) the source's end-effector paths relative to their limb roots (EFFECTORS from
     LIMB_ROOTS), scaled by each limb's target / source length: the paths a proportional character
-    would follow."""
-    pos_s, _ = motion.global_pose()
+    would follow. pose: `motion.global_pose()` if known."""
+    pos_s, _ = pose or motion.global_pose()
     src = maps["source"]
     out = np.empty((len(pos_s), len(EFFECTORS), 3))
     for e, (end, root) in enumerate(zip(EFFECTORS, LIMB_ROOTS)):
@@ -313,11 +314,12 @@ def effector_goals(target: Target, motion, maps: dict) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- contacts
-def contacts(motion, maps: dict) -> np.ndarray:
-    """(F, 4) whether each source foot joint of FEET is planted (`contacts.planted`)."""
+def contacts(motion, maps: dict, pose=None) -> np.ndarray:
+    """(F, 4) whether each source foot joint of FEET is planted (`contacts.planted`). pose:
+    `motion.global_pose()` if known."""
     from .contacts import planted
 
-    pos, _ = motion.global_pose()
+    pos, _ = pose or motion.global_pose()
     out = np.zeros((len(pos), len(FEET)), bool)
     have = [c for c, n in enumerate(FEET) if maps["source"][n] is not None]
     if have:
@@ -336,7 +338,7 @@ def _chain_length(target: Target, names) -> float:
     return n
 
 
-def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: bool = False):
+def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: bool = False, pose=None):
     """Step 3: feet held at their contacts, hands and feet on their scaled source paths, all above
     the floor. Returns refined (L, root, info)."""
     from . import contacts as C
@@ -349,7 +351,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
     dt = motion.frame_time
     L, root = L.copy(), root.copy()
     x, G = fk(target.parents, target.offsets, L, root)
-    goals_eff = effector_goals(target, motion, maps)
+    goals_eff = effector_goals(target, motion, maps, pose)
     clearance = lambda j: target.floor + 0.9 * (target.positions[j, 1] - target.floor)
     hold = C.close_gaps(planted, int(round(C.GAP_S / dt)))
     weight = np.zeros(hold.shape) if in_place else C.hold_weights(hold, dt)
@@ -421,12 +423,20 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
             data["P"].append(xc[:, 0])
             data["goal"].append(np.stack([lg["ga"], lg["gt"]], 1))
             data["floor"].append(np.broadcast_to([clearance(j) for j in js[2:]], (len(x), 3)))
-        y = ik.polish_legs({k: np.concatenate(v) for k, v in data.items()}, target.height)
-        F = len(x)
-        for n, lg in enumerate(full):
-            R = ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
-            for i, j in enumerate(lg["joints"][:4]):
-                L[:, j] = L[:, j] @ R[:, i]
+        data = {k: np.concatenate(v) for k, v in data.items()}
+        xs = np.concatenate([x[:, list(lg["joints"])] for lg in full])
+        miss = np.maximum(np.linalg.norm(xs[:, 2:4] - data["goal"], axis=2).max(axis=1),
+                          (data["floor"] - xs[:, 2:5, 1]).max(axis=1))
+        rows = np.flatnonzero(miss > ik.POLISH_TOL * target.height)
+        info["polished"] = int(len(rows))
+        if len(rows):
+            y = np.zeros((len(xs), 4, 3))
+            y[rows] = ik.polish_legs({k: v[rows] for k, v in data.items()}, target.height)
+            F = len(x)
+            for n, lg in enumerate(full):
+                R = ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
+                for i, j in enumerate(lg["joints"][:4]):
+                    L[:, j] = L[:, j] @ R[:, i]
     # what is still under the floor (a leg the clip does not map, a foot out of reach) lifts the root
     floor_joints = [target.names.index(tgt[n]) for n in FLOOR_JOINTS if n in tgt]
     if floor_joints:
@@ -449,14 +459,16 @@ def retarget(target: Target, motion, *, name: str | None = None, user_map=None, 
     if method not in ("full", "rotation", "naive"):
         raise ValueError(f"unknown retargeting method '{method}' (full, rotation or naive)")
     src_of, maps = correspondence(target, motion, user_map)
-    check_upright(motion, maps)
-    L, root, info = transfer(target, motion, src_of, maps, in_place=in_place, rest_align=method != "naive")
-    planted = contacts(motion, maps)
+    pose = motion.global_pose()
+    check_upright(motion, maps, pose)
+    L, root, info = transfer(target, motion, src_of, maps, in_place=in_place, rest_align=method != "naive",
+                             pose=pose)
+    planted = contacts(motion, maps, pose)
     info.update({"method": method, "mapped": int((src_of >= 0).sum()),
                  "missing": list(maps["source"].missing), "ignored": list(maps["source"].ignored),
                  "convention": maps["source"].convention, "in_place": in_place})
     if method == "full":
-        L, root, ik_info = solve_ik(target, motion, maps, L, root, planted, in_place=in_place)
+        L, root, ik_info = solve_ik(target, motion, maps, L, root, planted, in_place=in_place, pose=pose)
         if in_place:
             root[:, [0, 2]] = target.positions[0, [0, 2]]
         info.update(ik_info)
