@@ -82,15 +82,11 @@ def hold_weights(mask: np.ndarray, frame_time: float) -> np.ndarray:
     return out
 
 
-def hold_offsets(free: np.ndarray, mask: np.ndarray, floor_min, pivot=None) -> np.ndarray:
+def hold_offsets(free: np.ndarray, mask: np.ndarray, floor_min) -> np.ndarray:
     """(F, k, 3) offset from each joint's free path (F, k, 3) to its anchor: inside a contact the
     anchor (the free path's mean over the contact, raised to floor_min (k,)) minus the free path;
     across a gap, linear between the offsets at the gap's two ends; constant before the first and
-    after the last contact; zero for a joint that is never planted.
-
-    pivot: (anchors (F, 3), planted (F,), length) of the joint's parent (the ankle, for a toe): a
-    contact that overlaps one of the parent's has its anchor moved onto the sphere of that radius
-    around the parent's anchor, so both can be held at once with the bone's length."""
+    after the last contact; zero for a joint that is never planted."""
     F, k, _ = free.shape
     out = np.zeros((F, k, 3))
     t = np.arange(F, dtype=np.float64)
@@ -101,13 +97,38 @@ def hold_offsets(free: np.ndarray, mask: np.ndarray, floor_min, pivot=None) -> n
         known = np.zeros(F, bool)
         for s, e in runs:
             a = free[s:e, c].mean(axis=0)
-            if pivot is not None and pivot[1][s:e].any():
-                p = pivot[0][s + int(np.argmax(pivot[1][s:e]))]
-                a = on_sphere(p[None], a[None], pivot[2], floor_min[c])[0]
             a[1] = max(a[1], floor_min[c])
             out[s:e, c] = a - free[s:e, c]
             known[s:e] = True
         idx = np.flatnonzero(known)
+        for d in range(3):
+            out[:, c, d] = np.interp(t, idx, out[idx, c, d])
+    return out
+
+
+def foot_offsets(free: np.ndarray, mask: np.ndarray, floor_min, length: float) -> np.ndarray:
+    """`hold_offsets` for one foot's ankle and toe (free (F, 2, 3), mask (F, 2), floor_min (2,))
+    with anchors the foot bone (of `length`) can hold at once: contacts are settled in the order
+    they start, and one that starts while the other joint is held gets its anchor on the sphere of
+    radius `length` around that joint's anchor."""
+    F = len(free)
+    runs = sorted((s, c, e) for c in range(2) for s, e in intervals(mask[:, c]))
+    anchor = [np.full((F, 3), np.nan), np.full((F, 3), np.nan)]
+    for s, c, e in runs:
+        a = free[s:e, c].mean(axis=0)
+        a[1] = max(a[1], floor_min[c])
+        other = anchor[1 - c][s]
+        if not np.isnan(other[0]):
+            a = on_sphere(other[None], a[None], length, floor_min[c])[0]
+        anchor[c][s:e] = a
+    out = np.zeros((F, 2, 3))
+    t = np.arange(F, dtype=np.float64)
+    for c in range(2):
+        known = ~np.isnan(anchor[c][:, 0])
+        if not known.any():
+            continue
+        idx = np.flatnonzero(known)
+        out[idx, c] = anchor[c][idx] - free[idx, c]
         for d in range(3):
             out[:, c, d] = np.interp(t, idx, out[idx, c, d])
     return out

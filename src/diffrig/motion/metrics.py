@@ -21,6 +21,36 @@ def foot_sliding(positions, feet, planted, frame_time: float, height: float) -> 
     return float(v[both].mean()) if both.any() else float("nan")
 
 
+def sliding_beside_source(target_positions, target_joints, source_positions, source_joints, frame_time: float,
+                          target_height: float, source_height: float) -> list[tuple[float, float]]:
+    """Per foot joint pair (target joint, source joint): (target sliding, source sliding), each the
+    mean horizontal speed (% of its own height per second) over the frame pairs where the SOURCE
+    joint is planted (`contacts.planted`: low and slower than 5 % of height per second); nan where
+    it never is."""
+    from .contacts import planted
+
+    src = np.asarray(source_positions)
+    mask = planted(src[:, list(source_joints)], frame_time, source_height)
+    out = []
+    for c, (tj, sj) in enumerate(zip(target_joints, source_joints)):
+        out.append((foot_sliding(target_positions, [tj], mask[:, [c]], frame_time, target_height),
+                    foot_sliding(src, [sj], mask[:, [c]], frame_time, source_height)))
+    return out
+
+
+def correction_speed(positions, reference, joints, frame_time: float, height: float,
+                     percentile: float = 100.0) -> float:
+    """How fast (% of height per second; the given percentile over frames, the maximum by default)
+    the horizontal displacement of `joints` from a reference motion (the same clip without IK)
+    changes: a hold that starts or ends in one frame shows as a peak of the length jumped per frame
+    time. The reference's own jitter counts too."""
+    d = (np.asarray(positions)[:, joints] - np.asarray(reference)[:, joints])[..., [0, 2]]
+    if len(d) < 2:
+        return 0.0
+    v = np.linalg.norm(np.diff(d, axis=0), axis=-1).max(axis=1) / frame_time / height * 100.0
+    return float(np.percentile(v, percentile))
+
+
 def frames_below_floor(positions, joints, floor: float, height: float, tolerance: float = 0.0) -> int:
     """Frames where any of `joints` is below the floor by more than tolerance × height."""
     y = np.asarray(positions)[:, joints, 1]

@@ -375,10 +375,8 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
             free = np.stack([free_a, free_t], 1)
             wt = weight[:, ct] if src[side + "toe"] is not None else np.zeros(len(x))
             length = float(np.linalg.norm(x[0, toe] - x[0, ankle]))
-            off_a = C.hold_offsets(free[:, :1], hold[:, [ca]], [clearance(ankle)])[:, 0]
-            off_t = C.hold_offsets(free[:, 1:], hold[:, [ct]], [clearance(toe)],
-                                   pivot=(free_a + off_a, hold[:, ca], length))[:, 0]
-            ga, gt = C.foot_goals(free_a, free_t, weight[:, ca], wt, off_a, off_t, length, clearance(ankle),
+            off = C.foot_offsets(free, hold[:, [ca, ct]], [clearance(ankle), clearance(toe)], length)
+            ga, gt = C.foot_goals(free_a, free_t, weight[:, ca], wt, off[:, 0], off[:, 1], length, clearance(ankle),
                                   clearance(toe))
         w_hold = np.maximum(weight[:, ca], wt) if toe is not None else weight[:, ca]
         legs.append(dict(side=side, joints=(hip, knee, ankle, toe, end), ga=ga, gt=gt, w=w_hold,
