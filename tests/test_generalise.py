@@ -94,7 +94,7 @@ def test_box_fit_puts_the_template_on_the_mesh():
 @pytest.mark.parametrize("relative,why", [
     ("meshes/nonhumanoid/m2m_fox/m2m_fox.obj", "separate supports"),
     ("meshes/nonhumanoid/q_chair/q_chair.obj", "separate supports"),
-    ("meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs.obj", "no arms"),
+    ("meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs.obj", "no legs reach the ground"),
 ])
 def test_non_humanoids_are_refused_saying_what_was_expected(relative, why):
     with pytest.raises(RigError) as info:
@@ -172,4 +172,90 @@ def test_augmented_character_rigs_like_the_original(augment):
     r = diffrig.rig(mesh_from_arrays(v, f, path=f"{augment}.obj"), skin=None)
     gap = np.linalg.norm(_landmarks(r) - _landmarks(base), axis=1) / base.mesh.height
     assert gap.max() < 0.02, dict(zip(range(len(gap)), gap.round(4)))
+    _sides_ok(r)
+
+
+def _reach(r, side, joint="hand_end"):
+    """A joint's sideways distance from the chest, as a fraction of the mesh's width."""
+    m = r.mesh
+    hand, chest = (m.from_input(_joint(r, n)[None])[0] for n in (f"{side}_{joint}", "chest"))
+    return abs(hand[0] - chest[0]) / float(np.ptp(m.vertices[:, 0]))
+
+
+def test_arms_of_pieces_standing_apart_are_found():
+    """A mech whose arms are segments a gap apart (wider than the bridge): the pieces are joined
+    on a second try and the hands end in the arms' far segments, not inside the torso."""
+    from diffrig import pipeline
+
+    path = shared_file("meshes/robot/q_mech_george/q_mech_george.obj")
+    r = diffrig.rig(path, skin=None)
+    assert r.diagnostics["discretization"]["bridge_gap"] == pipeline.APART_GAP
+    for side in ("left", "right"):
+        assert _reach(r, side) > 0.25, side
+    _sides_ok(r)
+
+
+def test_level_arms_are_found_with_the_arms_raised_template(monkeypatch):
+    """A robot holding its arms level, which the A-pose template passes over (its hands go into
+    the shoulders): the T-posed template's second try puts the wrists well out along the arms."""
+    from diffrig import embed
+
+    path = shared_file("meshes/robot/q_mech_mike/q_mech_mike.obj")
+    r = diffrig.rig(path, skin=None)
+    _sides_ok(r)
+    monkeypatch.setattr(embed, "arms_raised", lambda sk: None)
+    without = diffrig.rig(path, skin=None)
+    for side in ("left", "right"):
+        assert _reach(r, side, "wrist") > 1.2 * _reach(without, side, "wrist"), side
+
+
+def test_arms_raised_levels_the_arms_and_keeps_the_bones():
+    from diffrig.embed import arms_raised
+
+    sk = diffrig.humanoid()
+    up = arms_raised(sk)
+    for side, sign in (("left", 1), ("right", -1)):
+        d = up.positions[sk.index(f"{side}_hand_end")] - up.positions[sk.index(f"{side}_shoulder")]
+        assert abs(d[1]) < 1e-6 * np.linalg.norm(d) and np.sign(d[0]) == sign
+    bones = lambda s: np.linalg.norm(s.positions[1:] - s.positions[list(s.parents[1:])], axis=1)
+    assert np.allclose(bones(up), bones(sk))
+    legs = [sk.index(n) for n in sk.names if "hip" in n or "knee" in n or "toe" in n]
+    assert np.allclose(up.positions[legs], sk.positions[legs])
+
+
+def test_big_head_with_ears_keeps_the_head_on_the_midline():
+    """A chibi whose ears reach higher than the top of its head: the head joint stays on the
+    mirror plane (not in an ear) and no limb crosses over."""
+    r = diffrig.rig(shared_file("meshes/cartoon/q_platformer_character/q_platformer_character.obj"),
+                    skin=None)
+    m = r.mesh
+    head = m.from_input(_joint(r, "head_end")[None])[0]
+    mid = 0.5 * (m.vertices[:, 0].min() + m.vertices[:, 0].max())
+    assert abs(head[0] - mid) < 0.1 * m.height
+    _sides_ok(r)
+
+
+def test_forearms_split_apart_are_found():
+    """Augmentation 'parts split apart': a tuning character's forearms cut off at the elbows and
+    moved 3 % of the height outwards. The hands are still found at the moved forearms' tips."""
+    import trimesh
+
+    from diffrig.mesh import mesh_from_arrays
+
+    tm = trimesh.load(str(shared_file(T_POSE)), process=False, force="mesh")
+    v, f = np.asarray(tm.vertices, float), np.asarray(tm.faces)
+    base = diffrig.rig(mesh_from_arrays(v, f, path="base.obj"), skin=None)
+    height = float(np.ptp(v[:, 1]))
+    elbow = abs(base.mesh.from_input(_joint(base, "left_elbow")[None])[0][0] - np.median(v[:, 0]))
+    x = v[:, 0] - np.median(v[:, 0])
+    out = np.abs(x) > elbow
+    f = f[out[f].all(1) | ~out[f].any(1)]  # faces across the cut go
+    v = v.copy()
+    v[out, 0] += np.sign(x[out]) * 0.03 * height
+    r = diffrig.rig(mesh_from_arrays(v, f, path="split.obj"), skin=None)
+    for side in ("left", "right"):
+        moved = base.mesh.from_input(_joint(base, f"{side}_hand_end")[None])[0]
+        moved[0] += (1 if side == "left" else -1) * 0.03 * height
+        tip = r.mesh.from_input(_joint(r, f"{side}_hand_end")[None])[0]
+        assert np.linalg.norm(tip - moved) < 0.05 * height, side
     _sides_ok(r)

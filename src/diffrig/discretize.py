@@ -42,6 +42,15 @@ class Grid:
 
 
 @dataclass(frozen=True)
+class Pieces:
+    """All packed spheres (largest first) and the sphere graph before parts are bridged."""
+
+    centers: np.ndarray
+    radii: np.ndarray
+    edges: np.ndarray
+
+
+@dataclass(frozen=True)
 class Discretization:
     """The discrete view of a mesh's interior (all in the normalised frame).
 
@@ -66,6 +75,8 @@ class Discretization:
     extremity: np.ndarray
     root_sphere: int
     inside: np.ndarray | None = None  # (nx, ny, nz) bool: the grid points inside the mesh
+    pieces: "Pieces | None" = None  # every packed sphere and the graph before bridging
+    bridge_gap: float = 0.0  # pieces this close to the torso's were joined to it
 
     @property
     def grid(self) -> Grid:
@@ -381,13 +392,14 @@ BRIDGE_GAP = 0.015  # normalised units (largest extent 0.9): parts this close ar
 # tuning characters' hair strands and props stand ≥ 0.02 apart
 
 
-def bridge_parts(centers: np.ndarray, radii: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def bridge_parts(centers: np.ndarray, radii: np.ndarray, edges: np.ndarray,
+                 max_gap: float = BRIDGE_GAP) -> np.ndarray:
     """The sphere graph with pieces that nearly touch the torso's joined to it.
 
     Rigid game characters and robots are built of parts that do not touch (a shin a hair's breadth
     below its thigh): each piece of the graph is joined by one edge, between its two spheres
     nearest surface to surface, to the piece of the largest sphere as it grows (nearest first), if
-    their gap is below BRIDGE_GAP. Pieces farther off (hair strands, props held apart) stay out."""
+    their gap is below `max_gap`. Pieces farther off (hair strands, props held apart) stay out."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
@@ -409,7 +421,7 @@ def bridge_parts(centers: np.ndarray, radii: np.ndarray, edges: np.ndarray) -> n
             i, j = np.unravel_index(np.argmin(gap), gap.shape)
             if best is None or gap[i, j] < best[0]:
                 best = (gap[i, j], c, part[i], body[j])
-        if best[0] >= BRIDGE_GAP:
+        if best[0] >= max_gap:
             break
         _, c, i, j = best
         added.append((min(i, j), max(i, j)))
@@ -423,9 +435,6 @@ def bridge_parts(centers: np.ndarray, radii: np.ndarray, edges: np.ndarray) -> n
 def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128,
                max_spheres: int = 1000) -> Discretization:
     """Mesh (normalised frame) → depth grid, medial samples, spheres, graph and shortest paths."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components, shortest_path
-
     # the band is exact for everything read here (see depth_band); the far field comes later
     grid, inside, dirs, full = depth_band(vertices, faces, resolution)
     if inside.sum() < 8:
@@ -434,7 +443,30 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
     if len(medial) < 10:
         raise ValueError("no medial surface found (the shape is too thin or has no parts)")
     centers, radii = pack_spheres(medial, mdepth, max_spheres)
-    edges = bridge_parts(centers, radii, sphere_graph(centers, radii, grid))
+    pieces = Pieces(centers, radii, sphere_graph(centers, radii, grid))
+    return _with_graph(pieces, BRIDGE_GAP, _grid=full, spacing=grid.spacing, medial=medial,
+                       medial_depth=mdepth, inside=inside)
+
+
+def rebridged(disc: Discretization, gap: float) -> Discretization | None:
+    """The discretization with pieces up to `gap` apart joined to the body (`bridge_parts`), or
+    None if that joins nothing more than `disc` has."""
+    p = disc.pieces
+    if p is None or gap <= disc.bridge_gap:
+        return None
+    out = _with_graph(p, gap, _grid=disc._grid, spacing=disc.spacing, medial=disc.medial,
+                      medial_depth=disc.medial_depth, inside=disc.inside)
+    return out if len(out.centers) > len(disc.centers) else None
+
+
+def _with_graph(pieces: Pieces, gap: float, **fields) -> Discretization:
+    """The sphere graph of the torso's piece (others joined within `gap`), its shortest paths and
+    extremities, as a Discretization with `fields`."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components, shortest_path
+
+    centers, radii = pieces.centers, pieces.radii
+    edges = bridge_parts(centers, radii, pieces.edges, gap)
     n = len(centers)
     w = np.linalg.norm(centers[edges[:, 0]] - centers[edges[:, 1]], axis=1)
     a = sp.coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
@@ -459,7 +491,6 @@ def discretize(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 128
         adj[i].append(j)
         adj[j].append(i)
     extremity = np.array([all(g[i] >= g[j] for j in adj[i]) and len(adj[i]) > 0 for i in range(n)])
-    return Discretization(_grid=full, spacing=grid.spacing, medial=medial, medial_depth=mdepth,
-                          centers=centers, radii=radii, edges=edges, dist=dist.astype(np.float64),
+    return Discretization(centers=centers, radii=radii, edges=edges, dist=dist.astype(np.float64),
                           pred=pred.astype(np.int64), extremity=extremity, root_sphere=0,
-                          inside=inside)
+                          pieces=pieces, bridge_gap=gap, **fields)

@@ -11,6 +11,9 @@ Changes against Pinocchio:
   legs that touch do not merge their paths through the air between them;
 - extremities are local maxima of the geodesic distance from the torso's sphere;
 - a leaf is placed at its extremity's surface tip, not at the sphere centre;
+- the mirror plane is where the spheres' volume is; leaves keep to their side of it and the
+  midline joints (hips, chest, head) near it, so ears, a hat's brim or a shoulder pad do not draw
+  them aside;
 - shapes without two separate, thin legs are refused as not humanoid (`humanoid_problem`).
 
 All parent-only penalties of a joint are computed once, for every candidate under every sphere its
@@ -43,6 +46,8 @@ WEIGHTS = {
 REJECT = np.inf
 MAX_EXPANSIONS = 4_000  # A* states per threshold; the shared humanoids need at most ~2,000
 HEIGHT_BAND = 0.35  # a leaf's sphere lies within this fraction of the height of the template's leaf
+CENTRE_BAND = 0.08  # a joint of the midline (hips, chest, head) lies within this fraction of the
+# height of the torso's mirror plane, where any candidate does; tuning humanoids' ≤ 0.032 off it
 LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
 BLOCK_PATHS = 32768  # parent-candidate paths per `pair_block` call when a joint's block is computed
@@ -84,15 +89,20 @@ class _Problem:
         side = self.sides()
         band = self.height_band(c[:, 1] - r, c[:, 1] + r)
         self.cands = []
+        self.mid = float(np.average(c[:, 0], weights=r**3))  # the mirror plane: where the volume is
+        dx = c[:, 0] - self.mid
+        central = np.abs(dx) <= CENTRE_BAND * height
         for k, j in enumerate(red.joints):
             if j in fat:
-                cand = np.arange(min(50, self.n))
+                cand = np.arange(self.n) < 50
             elif not kids[j]:
-                cand = disc.extremity & (side[j] * (c[:, 0] - c[0, 0]) >= 0)
-                cand = np.flatnonzero(cand & band[j]) if (cand & band[j]).any() else np.flatnonzero(cand)
+                cand = disc.extremity & (side[j] * dx >= 0)
+                cand = cand & band[j] if (cand & band[j]).any() else cand
             else:
-                cand = np.arange(self.n)
-            self.cands.append(cand)
+                cand = np.ones(self.n, bool)
+            if side[j] == 0 and (cand & central).any():
+                cand = cand & central
+            self.cands.append(np.flatnonzero(cand))
         self.feet = {red.joints.index(f) for f in sk.feet if f in red.joints}
         mirror = sk.mirror_of()
         self.red_mirror = {}
@@ -124,8 +134,8 @@ class _Problem:
         """+1 / -1 for the template's joints of a mirror pair at +X / -X, 0 for the others.
 
         In the canonical frame (the character's left at +X) a left leaf joint lies on the +X side of
-        the torso's sphere, a right one on the -X side: the search is kept to that side, so that
-        legs joined by a dress or limbs touching the body are not crossed."""
+        the mirror plane (`mid`), a right one on the -X side: the search is kept to that side, so
+        that legs joined by a dress or limbs touching the body are not crossed."""
         sk = self.sk
         mirror = sk.mirror_of()
         x = sk.positions[:, 0] - sk.positions[0, 0]
@@ -457,8 +467,8 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
         pts = prob.along_paths(nodes, prob.chain_fractions(k))[0]
         for j, x in zip(red.chains[k], pts):
             pos[j] = x
-    pos = _uncross(pos, prob.sides(), sk.mirror_of(), pos[0, 0])
-    pos = _extend_leaves(disc, sk, pos, vertices)
+    pos = _uncross(pos, prob.sides(), sk.mirror_of(), prob.mid)
+    pos = _extend_leaves(disc, sk, pos, vertices, prob.mid)
     problem = humanoid_problem(prob, placed)
     return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
                      threshold=th, doubts=(problem,) if problem else ())
@@ -485,6 +495,31 @@ def upside_down(disc: Discretization, sk: Skeleton, vertices, upright: Embedding
     if upright.penalty * FLIP_MARGIN < best:
         return False, None
     return None, None
+
+
+def arms_raised(sk: Skeleton) -> Skeleton | None:
+    """The template with each arm (the subtree of `left_shoulder` / `right_shoulder`) turned about
+    its shoulder until the shoulder → hand end line is level, pointing out along ±X: a T-pose, for
+    characters whose level arms the A-pose template does not find. None without those joints."""
+    pos = np.array(sk.positions, np.float64)
+    kids = sk.children
+    for side in ("left", "right"):
+        names = (f"{side}_shoulder", f"{side}_hand_end")
+        if not all(n in sk.names for n in names):
+            return None
+        s, h = (sk.index(n) for n in names)
+        u = _unit(pos[h] - pos[s])
+        v = _unit(np.array([np.sign(u[0]) or 1.0, 0.0, u[2]]))
+        axis, c = np.cross(u, v), float(np.dot(u, v))
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = np.eye(3) + k + k @ k / (1.0 + c)  # Rodrigues: u onto v (never opposite here)
+        todo, sub = list(kids[s]), []
+        while todo:
+            j = todo.pop()
+            sub.append(j)
+            todo.extend(kids[j])
+        pos[sub] = pos[s] + (pos[sub] - pos[s]) @ rot.T
+    return sk.with_positions(pos)
 
 
 def _uncross(pos: np.ndarray, side: np.ndarray, mirror, mid: float) -> np.ndarray:
@@ -556,12 +591,14 @@ def humanoid_problem(prob: "_Problem", placed) -> str | None:
     return None
 
 
-def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices: np.ndarray | None):
+def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices: np.ndarray | None,
+                   mid: float):
     """Move each leaf joint from its sphere centre to the surface tip of its extremity.
 
     The tip is the mesh vertex near the leaf sphere that reaches furthest along the blend of the
     embedded chain's direction and the template's last-bone direction (a toe points forward even
-    though the leg points down; a hand tip follows the arm whatever the arm pose).
+    though the leg points down; a hand tip follows the arm whatever the arm pose); a leaf of the
+    midline (the head) keeps to it, so that ears or a hat's brim do not draw it aside.
     """
     out = pos.copy()
     if vertices is None:
@@ -569,6 +606,8 @@ def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices
     kids = sk.children
     red = reduce(sk)
     chain_start = {red.chains[k][-1]: red.chains[k][0] for k in range(1, len(red.joints))}
+    mirror = sk.mirror_of()
+    central = np.abs(vertices[:, 0] - mid) <= CENTRE_BAND * np.ptp(vertices[:, 1])
     for j, p in enumerate(sk.parents):
         if p < 0 or kids[j]:
             continue
@@ -578,6 +617,8 @@ def _extend_leaves(disc: Discretization, sk: Skeleton, pos: np.ndarray, vertices
         d = _unit(d_chain + d_tpl)
         r = disc.radii[np.argmin(np.linalg.norm(disc.centers - pos[j], axis=1))]
         near = np.linalg.norm(vertices - pos[j], axis=1) < 2.5 * r + 0.04
+        if mirror[j] == j and (near & central).any():  # a midline leaf's tip is on the midline
+            near &= central
         if not near.any():
             continue
         cand = vertices[near]

@@ -10,6 +10,8 @@ tuning sources of ../shared/data (benchmarks/corpus.py) and set well clear of ev
   reach with), refused only where the mesh shows none either (its upper half no wider than its
   lower half: arms too thin to embed still widen it). Only for templates with the default arm
   joints: a custom template without arms (legs only) is not asked for them;
+- legs: the embedded toe tips' height above the floor (a walker whose legs stand apart from its
+  body has its toes put inside the body, far above the ground); with the default arm joints only;
 - a head, where no embedding was found: the top of the mesh narrower than its widest part (a box
   or a ball has none);
 - solidity: the solid's volume against its convex hull's (a box or a ball fills its hull; a body
@@ -28,6 +30,8 @@ MIN_REACH = 0.08  # hand's sideways reach / height; tuning humanoids ≥ 0.20 (0
 MIN_HAND_TOE = 0.2  # hand tip to toe tip / height; tuning humanoids ≥ 0.4 (hands above the hips)
 MIN_SPREAD = 1.2  # upper half's width / lower half's, below which a mesh shows no arms; tuning
 # humanoids with their arms out ≥ 1.8 (with them down, their hands reach ≥ 0.20 anyway)
+MAX_TOE_HEIGHT = 0.3  # the lower toe tip's height above the floor / height; tuning humanoids ≤ 0.01,
+# the template's knees at 0.26: toes above them stand on no leg
 HEAD_SLAB = 0.12  # the top slab, as a fraction of the height
 MAX_HEAD_WIDTH = 0.5  # its width / the widest slab's; tuning humanoids ≤ 0.3, a box 1
 MAX_SOLIDITY = 0.8  # solid volume / convex hull volume; a box or a ball ≈ 1
@@ -64,6 +68,16 @@ def arm_score(names, positions: np.ndarray, height: float) -> float | None:
         scores.append(min(abs(hand[0] - p["chest"][0]) / (MIN_REACH * height),
                           np.linalg.norm(hand - p[f"{side}_toe_end"]) / (MIN_HAND_TOE * height)))
     return float(min(scores))
+
+
+def toe_height(names, positions: np.ndarray, vertices: np.ndarray) -> float | None:
+    """The lower embedded toe tip's height above the mesh's lowest point ÷ the mesh's height; None
+    without the default template's toe joints."""
+    toes = [list(names).index(n) for n in ("left_toe_end", "right_toe_end") if n in names]
+    if len(toes) < 2:
+        return None
+    y = vertices[:, 1]
+    return float((positions[toes, 1].min() - y.min()) / max(float(np.ptp(y)), 1e-12))
 
 
 def spread(vertices: np.ndarray) -> float:
@@ -125,7 +139,12 @@ def _refusal(vertices, inside, names, positions, embedded, spacing) -> str | Non
     if not embedded and head_width(vertices) > MAX_HEAD_WIDTH:
         return (f"not a humanoid: no skeleton embedding was found and nothing on top is narrower "
                 f"than the body (no head); {expected}")
+    toes = toe_height(names, positions, vertices) if embedded else None
     arms = arm_score(names, positions, height)
+    if toes is not None and toes > MAX_TOE_HEIGHT and arms is not None:
+        return (f"not a humanoid: no legs reach the ground (the feet found are {toes:.0%} of the "
+                f"height above it; legs missing or apart from the body?); {expected}, or give a "
+                f"template that fits it (--template)")
     if arms is not None and arms < 1 and spread(vertices) < MIN_SPREAD:
         return (f"not a humanoid: no arms were found (no hands away from the chest and the legs); "
                 f"{expected}, or give a template without arms (--template)")
@@ -134,7 +153,12 @@ def _refusal(vertices, inside, names, positions, embedded, spacing) -> str | Non
 
 def doubts(vertices: np.ndarray, names, positions: np.ndarray) -> list[str]:
     """What looks wrong in a rig that was not refused."""
+    out = []
     arms = arm_score(names, positions, max(float(np.ptp(vertices[:, 1])), 1e-12))
     if arms is not None and arms < 1:
-        return ["the hands were not found outside the torso (arms too thin or apart from the body?)"]
-    return []
+        out.append("the hands were not found outside the torso (arms too thin or apart from the body?)")
+    toes = toe_height(names, positions, vertices)
+    if toes is not None and toes > MAX_TOE_HEIGHT:
+        out.append(f"the feet were not found near the ground ({toes:.0%} of the height above it; "
+                   "legs apart from the body?)")
+    return out

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .humanoid_check import arm_score, toe_height
 from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
 from .mesh import HEAD_DOUBT, Mesh, MeshError, load_mesh, orientation_rotation, settle_head, turned
@@ -133,6 +134,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
             e = embed_mod.embed(d, template, m.vertices)
             if fix_orientation is not False:
                 m, d, e = _settle_orientation(m, d, e, template, resolution)
+            d, e, posed = _second_tries(m, d, e, template)
         except ValueError as exc:
             raise RigError(where, str(exc)) from None
         orient = m.report.orientation if m.report else None
@@ -146,7 +148,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
         "mesh": m.report.as_dict() if m.report else {},
         "discretization": {"grid_spacing": d.spacing, "medial_samples": int(len(d.medial)),
                            "spheres": int(len(d.centers)), "graph_edges": int(len(d.edges)),
-                           "extremities": int(d.extremity.sum())},
+                           "extremities": int(d.extremity.sum()), "bridge_gap": d.bridge_gap},
         "embedding": {"penalty": e.penalty, "expanded_states": e.expanded,
                       "threshold": e.threshold},
     }
@@ -160,13 +162,13 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
         from . import refine as refine_mod
 
         with _timed(timings, "refine", progress):
-            job = refine_mod.start(d, template, positions, m.vertices, m.faces, solver=solver)
+            job = refine_mod.start(d, posed, positions, m.vertices, m.faces, solver=solver)
             if skin not in (None, "nearest"):  # the solve waits without the GIL meanwhile; this
                 from .skin.heat import heat_operators  # time counts here, not in "skin"
 
                 ops = heat_operators(m.vertices, m.faces)
             r = job.result()
-            positions = refine_mod.calibrate(r.positions, template, m.vertices, m.faces,
+            positions = refine_mod.calibrate(r.positions, posed, m.vertices, m.faces,
                                              d.grid.depth_at)
         diag["refinement"] = {"energy_before": r.energy_before, "energy_after": r.energy_after,
                               "steps": r.steps, "converged": r.success}
@@ -176,6 +178,45 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     timings["total"] = sum(timings.values())
     return Rig(skeleton=sk, normalised=positions, mesh=m, timings_s=timings, diagnostics=diag,
                weights=weights)
+
+
+APART_GAP = 0.05  # normalised units: how far apart the pieces of a limb may be, where the limbs
+# were not found with discretize.BRIDGE_GAP (tuning: forearms split off by up to this are found)
+FLOOR_TOE = 0.05  # feet found: a toe tip this close to the floor (fraction of the height; tuning ≤ 0.01)
+
+
+def _quality(names, e, vertices) -> tuple:
+    """How well an embedding stands for a humanoid, for comparison: (embedded, no doubt, hands and
+    feet found, the arms' score)."""
+    arms = arm_score(names, e.positions, float(np.ptp(vertices[:, 1])))
+    toes = toe_height(names, e.positions, vertices)
+    found = (arms is None or arms >= 1) and (toes is None or toes <= FLOOR_TOE)
+    return (bool(e.spheres), not e.doubts, found, arms or 0.0)
+
+
+def _second_tries(m: Mesh, d, e, template: Skeleton):
+    """Where the embedding found no arms or legs, two more tries, each kept if its embedding is
+    better (`_quality`): limbs built of pieces that stand apart (a robot's segments) joined to the
+    body up to APART_GAP; then the template with its arms level (`embed.arms_raised`), for arms
+    held out that the A-pose template passes over. Returns (discretization, embedding, the
+    template embedded)."""
+    from . import discretize as disc_mod
+    from . import embed as embed_mod
+
+    best = (d, e, template, _quality(template.names, e, m.vertices))
+    if best[3][:3] == (True, True, True):
+        return d, e, template
+    d2 = disc_mod.rebridged(d, APART_GAP)
+    if d2 is not None:
+        e2 = embed_mod.embed(d2, template, m.vertices)
+        q = _quality(template.names, e2, m.vertices)
+        best = (d2, e2, template, q) if q > best[3] else best
+    posed = embed_mod.arms_raised(template)
+    if posed is not None and not best[3][2]:
+        e3 = embed_mod.embed(best[0], posed, m.vertices)
+        q = _quality(template.names, e3, m.vertices)
+        best = (best[0], e3, posed, q) if q > best[3] else best
+    return best[:3]
 
 
 def _settle_orientation(m: Mesh, d, e, template: Skeleton, resolution: int):
