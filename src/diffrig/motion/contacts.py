@@ -19,13 +19,21 @@ CONTACT_SPEED = 0.05  # planted: slower than this × actor height per second ...
 CONTACT_HEIGHT = 0.02  # ... and within this × actor height of the joint's low height
 LOW_PERCENTILE = 2.0  # a joint's low height: this percentile of its height over the clip
 GAP_S = 0.05  # gaps in a joint's contact shorter than this are closed (noise at high frame rates)
+SPEED_SPAN_S = 1.0 / 15.0  # detection also measures speed over this span (two frames at 30 fps)
 RAMP_S = 0.15  # the hold fades in before and out after a contact over this many seconds
 
 
-def horizontal_speed(x: np.ndarray, frame_time: float) -> np.ndarray:
+def horizontal_speed(x: np.ndarray, frame_time: float, span_s: float | None = None) -> np.ndarray:
     """(F, ...) horizontal speed of points x (F, ..., 3) per second: central differences, one-sided
-    at the ends."""
+    at the ends; with span_s, over ±span_s / 2 (a whole number of frames, at least one), so that
+    the speed of a noisy joint does not grow with the frame rate."""
     F = len(x)
+    k = 1 if span_s is None else max(int(round(span_s / (2.0 * frame_time))), 1)
+    if k > 1 and F > 2 * k:
+        i = np.arange(F)
+        lo, hi = np.maximum(i - k, 0), np.minimum(i + k, F - 1)
+        d = np.linalg.norm(x[hi][..., [0, 2]] - x[lo][..., [0, 2]], axis=-1)
+        return d / ((hi - lo) * frame_time).reshape((F,) + (1,) * (d.ndim - 1))
     if F < 2:
         return np.zeros(x.shape[:-1])
     d = np.linalg.norm(np.diff(x[..., [0, 2]], axis=0), axis=-1) / frame_time
@@ -34,12 +42,22 @@ def horizontal_speed(x: np.ndarray, frame_time: float) -> np.ndarray:
     return np.concatenate([d[:1], 0.5 * (d[1:] + d[:-1]), d[-1:]])
 
 
-def planted(x: np.ndarray, frame_time: float, height: float) -> np.ndarray:
+def planted(x: np.ndarray, frame_time: float, height: float, span_s: float | None = None) -> np.ndarray:
     """(F, k) whether each of k joints (positions x (F, k, 3), +Y up) is planted: within
-    CONTACT_HEIGHT × height of its low height and horizontally slower than CONTACT_SPEED × height/s."""
+    CONTACT_HEIGHT × height of its low height and horizontally slower than CONTACT_SPEED × height/s
+    (the speed between neighbouring frames, or over span_s: `horizontal_speed`)."""
     x = np.asarray(x, np.float64)
     low = np.percentile(x[..., 1], LOW_PERCENTILE, axis=0)
-    return (x[..., 1] <= low + CONTACT_HEIGHT * height) & (horizontal_speed(x, frame_time) < CONTACT_SPEED * height)
+    slow = horizontal_speed(x, frame_time, span_s) < CONTACT_SPEED * height
+    return (x[..., 1] <= low + CONTACT_HEIGHT * height) & slow
+
+
+def detect(x: np.ndarray, frame_time: float, height: float) -> np.ndarray:
+    """(F, k) the contacts the retargeting holds: `planted` between neighbouring frames (the
+    measure's definition) or over SPEED_SPAN_S (the same at any frame rate), gaps up to GAP_S
+    closed."""
+    p = planted(x, frame_time, height) | planted(x, frame_time, height, SPEED_SPAN_S)
+    return close_gaps(p, int(round(GAP_S / frame_time)))
 
 
 def intervals(mask: np.ndarray) -> list[tuple[int, int]]:

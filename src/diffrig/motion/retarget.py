@@ -315,16 +315,16 @@ def effector_goals(target: Target, motion, maps: dict, pose=None) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------- contacts
 def contacts(motion, maps: dict, pose=None) -> np.ndarray:
-    """(F, 4) whether each source foot joint of FEET is planted (`contacts.planted`). pose:
+    """(F, 4) whether each source foot joint of FEET is in contact (`contacts.detect`). pose:
     `motion.global_pose()` if known."""
-    from .contacts import planted
+    from .contacts import detect
 
     pos, _ = pose or motion.global_pose()
     out = np.zeros((len(pos), len(FEET)), bool)
     have = [c for c, n in enumerate(FEET) if maps["source"][n] is not None]
     if have:
         idx = [motion.names.index(maps["source"][FEET[c]]) for c in have]
-        out[:, have] = planted(pos[:, idx], motion.frame_time, motion.height)
+        out[:, have] = detect(pos[:, idx], motion.frame_time, motion.height)
     return out
 
 
@@ -353,7 +353,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
     x, G = fk(target.parents, target.offsets, L, root)
     goals_eff = effector_goals(target, motion, maps, pose)
     clearance = lambda j: target.floor + 0.9 * (target.positions[j, 1] - target.floor)
-    hold = C.close_gaps(planted, int(round(C.GAP_S / dt)))
+    hold = planted
     weight = np.zeros(hold.shape) if in_place else C.hold_weights(hold, dt)
     legs = []
     for side in ("left_", "right_"):
