@@ -174,8 +174,8 @@ def render(res: dict) -> str:
     for key, r in res["pairs"].items():
         split = res["characters"][key.split(" → ")[1]]
         if "refused" in r:
-            rows.append(f"| {key} | {split} | {r['frames']} ({r['fps']:g}) | refused: {r['refused']} | – | – | – | – | "
-                        "– | – | – |")
+            rows.append(f"| {key} | {split} | {r['frames']} ({r['fps']:g}) | refused: {r['refused']} "
+                        "| – | – | – | – | – | – | – |")
             continue
         fu, ro, na = r["full"], r["rotation"], r["naive"]
         cell = " · ".join(f"{f(fu['sliding'][n]['target'])} ({f(fu['sliding'][n]['source'])})"
@@ -212,6 +212,7 @@ def summarise(res: dict) -> dict:
     P = {k: p for k, p in res["pairs"].items() if "refused" not in p}
     split = lambda k: res["characters"][k.split(" → ")[1]]
     joints = lambda m: [v for p in P.values() for v in p[m]["sliding"].values() if not np.isnan(v["source"])]
+    mean = lambda vals: float(np.mean(vals)) if vals else float("nan")
     warm_s = sum(p["full"]["warm_s"] for p in P.values())
     long = [p for p in P.values() if p["frames"] >= 500]
     return {
@@ -222,9 +223,9 @@ def summarise(res: dict) -> dict:
         "ok_validation": f"{sum(p['full']['sliding_ok'] for k, p in P.items() if split(k) == 'validation')}/"
                          f"{sum(split(k) == 'validation' for k in P)}",
         "with_contacts": sum(any(not np.isnan(v["source"]) for v in p["full"]["sliding"].values()) for p in P.values()),
-        "full_sliding": float(np.mean([v["target"] for v in joints("full")])) if joints("full") else float("nan"),
-        "rotation_sliding": float(np.mean([v["target"] for v in joints("rotation")])) if joints("full") else float("nan"),
-        "source_sliding": float(np.mean([v["source"] for v in joints("full")])) if joints("full") else float("nan"),
+        "full_sliding": mean([v["target"] for v in joints("full")]),
+        "rotation_sliding": mean([v["target"] for v in joints("rotation")]),
+        "source_sliding": mean([v["source"] for v in joints("full")]),
         "naive_below": sum(p["naive"]["frames_below_floor"] for p in P.values()),
         "rotation_below": sum(p["rotation"]["frames_below_floor"] for p in P.values()),
         "full_below": sum(p["full"]["frames_below_floor"] for p in P.values()),
@@ -232,7 +233,8 @@ def summarise(res: dict) -> dict:
         "bone_max": max(p["full"]["bone_length_error"] for p in P.values()),
         "warm_fps_total": sum(p["frames"] for p in P.values()) / warm_s,
         "warm_fps_median": float(np.median([p["full"]["warm_fps"] for p in P.values()])),
-        "warm_fps_long": sum(p["frames"] for p in long) / sum(p["full"]["warm_s"] for p in long) if long else float("nan"),
+        "warm_fps_long": (sum(p["frames"] for p in long) / sum(p["full"]["warm_s"] for p in long)
+                          if long else float("nan")),
     }
 
 

@@ -164,7 +164,7 @@ def test_cli_animate_adds_valid_animations(rigged):
         pytest.fail("node / gltf-validator missing under CI")
 
 
-@pytest.mark.parametrize("problem", ["bad_bvh", "no_character", "bad_frames", "bad_units"])
+@pytest.mark.parametrize("problem", ["bad_bvh", "no_character", "bad_frames", "bad_units", "quadruped"])
 def test_cli_animate_user_errors(tmp_path, rigged, problem):
     out, env = rigged
     clip = shared_file("bvh/cmu_jumping_jacks.bvh")
@@ -180,9 +180,12 @@ def test_cli_animate_user_errors(tmp_path, rigged, problem):
     elif problem == "bad_frames":
         args = ["animate", out, clip, "--frames", "x:y"]
         name = "--frames"
-    else:
+    elif problem == "bad_units":
         args = ["animate", out, clip, "--units", "furlong"]
         name = "furlong"
+    else:  # a fox: refused, not retargeted onto the humanoid
+        args = ["animate", out, shared_file("bvh/m2m_fox_walk.bvh")]
+        name = "m2m_fox_walk.bvh"
     p = _run(args, env)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()

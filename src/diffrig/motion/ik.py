@@ -11,9 +11,10 @@ batched Gauss–Newton polish of each leg in JAX.
    the increments and the frame's data) over hip, knee, ankle and toe increments from the analytic
    pose: ankle and toe at their goals, ankle, toe and toe end above the floor, small increments.
    It only has work where the analytic pose left something (a goal out of reach, a foot the floor
-   and its goal pull apart), and only those leg-frames are solved. Solved by a few Gauss–Newton steps written here rather than optimistix: the problem
-   is tiny (12 unknowns), and a fixed-step loop traces and compiles in a fraction of the time of
-   optimistix's Levenberg–Marquardt, which matters to a fresh `diffrig animate`.
+   and its goal pull apart), and only those leg-frames are solved, by a few damped Gauss–Newton
+   steps written here rather than optimistix: the problem is tiny (12 unknowns), and the fixed-step
+   loop traces and compiles in about a third of the time of optimistix's Levenberg–Marquardt on the
+   same residuals, which a fresh `diffrig animate` pays.
 """
 
 from __future__ import annotations
@@ -149,10 +150,11 @@ def _rotvec_matrix(w):
     import jax.numpy as jnp
 
     th2 = jnp.sum(w * w, -1)[..., None, None]
-    th = jnp.sqrt(th2 + 1e-20)
     small = th2 < 1e-8
+    safe = jnp.where(small, 1.0, th2)  # the branch not taken stays finite, and so do its derivatives
+    th = jnp.sqrt(safe)
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-20))
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
     z = jnp.zeros_like(w[..., 0])
     K = jnp.stack([jnp.stack([z, -w[..., 2], w[..., 1]], -1), jnp.stack([w[..., 2], z, -w[..., 0]], -1),
                    jnp.stack([-w[..., 1], w[..., 0], z], -1)], -2)

@@ -12,14 +12,18 @@ Three steps, each usable alone:
    onto A-pose and back, or Rokoko's folded rest). Unmapped joints follow their parent. The root
    trajectory is the source hips' path scaled by the leg-length ratio, standing on the target's
    floor and starting at the target's rest position.
-2. **Foot contacts** (`contacts`): a source foot joint (ankle or toe) is planted where it is near
-   its lowest height and moves slower than 5 % of the actor's height per second.
-3. **Per-frame inverse kinematics** (`solve_ik`): a least-squares problem per frame over rotation
-   increments of the legs and arms and the root translation (so bone lengths stay exact), solved with
-   optimistix Levenberg–Marquardt, vmapped over frames and warm-started at the transferred pose:
-   planted feet stay at their anchors (weights ramped in and out over a few frames, so the motion
-   stays smooth), feet stay above the floor, hands and feet follow the source's end-effector paths
-   scaled by proportion, and the pose stays close to the transferred one.
+2. **Foot contacts** (`contacts`, see `contacts.py`): each source foot joint (ankle = heel, toe)
+   has its own contacts: planted where it is near its lowest height and slower than 5 % of the
+   actor's height per second (thresholds in seconds and heights, so any frame rate).
+3. **Inverse kinematics** (`solve_ik`, see `ik.py`): each foot joint's goal is its free path (the
+   source's ankle path relative to the hip, scaled by leg length; the toe keeps the foot's
+   transferred direction) pulled onto its anchor while planted, the hold fading in and out over
+   `contacts.RAMP_S`; a planted toe makes the heel pivot about it (heel-off). The root drops where
+   a held foot is out of reach; analytic two-bone IK puts ankles (and wrists, on their scaled
+   source paths) on their goals and aims the toes, keeping toe ends above the floor; a batched
+   Gauss–Newton polish in JAX solves the leg-frames the analytic pose leaves off their goals; what
+   is still under the floor (a clip whose legs do not map) lifts the root. Only rotations and the
+   root's height change, so bone lengths stay exact.
 
 Everything is in the target's coordinates (the character's mesh units, +Y up); rotations are local
 to the bind pose (identity = bind pose), as diffrig's glTF writes them.
