@@ -261,7 +261,8 @@ def main(argv=None) -> int:
         if n not in clips:
             print(f"bench_motion: no clip {n} in {DATA / 'bvh'}", file=sys.stderr)
             return 2
-    res = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "pairs": {},
+    load = "load average {:.1f} at the start".format(os.getloadavg()[0]) if hasattr(os, "getloadavg") else ""
+    res = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {load}", "pairs": {},
            "characters": {c: CHARACTERS[c][1] for c in chars}}
     targets = {}
     for c in chars:

@@ -26,7 +26,7 @@ import numpy as np
 REACH = 0.999  # a limb reaches at most this fraction of its length (a straight knee has no plane)
 GN_STEPS = 4
 GN_DAMPING = 1e-4
-CHUNK = 256  # frames × legs per compiled call (fixed, so no clip length compiles anew)
+CHUNK = 64  # frames × legs per compiled call (fixed, so no clip length compiles anew)
 WEIGHTS = (10.0, 30.0, 0.3)  # goal, floor, increment size
 FLOOR_MARGIN = 0.002  # the analytic toe turn keeps the toe end this × height above its clearance
 POLISH_TOL = 1e-4  # leg-frames whose goals or floor the analytic pose misses by more (× height) are polished
