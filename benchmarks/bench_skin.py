@@ -1,12 +1,15 @@
 #!/usr/bin/env python
-"""Benchmark skinning on every shared character with ground-truth weights: nearest joint (the seed app), bone heat, the default, Pinocchio.
+"""Benchmark skinning on every shared character with ground-truth weights: nearest joint (the seed app), bone heat, learned conventions, fitted, Pinocchio.
 
-    python benchmarks/bench_skin.py [--out benchmarks/results] [--meshes NAME ...] [--methods nearest heat auto fitted]
-                                    [--poses 20] [--readme]
+    python benchmarks/bench_skin.py [--out benchmarks/results] [--meshes NAME ...]
+                                    [--methods nearest heat learned learned:roles fitted] [--poses 20] [--readme]
+    python benchmarks/bench_skin.py --learn-conventions   # relearn diffrig/data/skin_conventions.json
 
 The GROUND-TRUTH skeleton of each rigged character of benchmarks/corpus.py (MakeHuman's rule rigs,
 the artists' rigs of the game characters) is skinned as `diffrig skin MESH --skeleton RIG` does it,
-control joints included, so that only skinning is compared; tuning and validation sources apart:
+control joints included, so that only skinning is compared; tuning and validation sources apart.
+Methods: `diffrig.skin`'s, and `learned:roles` (the role conventions even where a shipped name prior
+applies, i.e. on MakeHuman's CMU rigs).
 
 - weight error: mean over vertices of the L1 distance between predicted and true weight vectors, and
   influence precision / recall (influence = weight > 0.01);
@@ -16,12 +19,14 @@ control joints included, so that only skinning is compared; tuning and validatio
   mesh height;
 - stretch: mean squared relative change of squared edge lengths of the skinned mesh;
 - a crash is recorded as the method's result for that character, never hidden;
-- warm time of each method (median of 3 after one warm-up call).
+- warm time of each method (median of 3 after one warm-up call; `fitted`: one call, compiling
+  included).
 
 Pinocchio's bone heat on the ground-truth skeleton (../shared/baselines/pinocchio, where present) is
 scored like ours. Writes OUT/skin.json, OUT/skin.md and OUT/skin_worst.png (the characters the
 default deforms worst, each in its worst pose, coloured by the distance from the artist's skinning);
 --readme replaces the text between `<!-- bench:skin -->` and `<!-- /bench:skin -->` in README.md.
+--learn-conventions learns the role conventions from the tuning sources (`learn_conventions`).
 """
 
 from __future__ import annotations
@@ -123,7 +128,16 @@ def pinocchio_own(name: str, sk, n_vertices: int):
     return W, [sk.index(j) for j in PINOCCHIO_BONES_CMU]
 
 
-METHODS = ("nearest", "heat", "auto")  # measured by default; add "fitted" with --methods
+METHODS = ("nearest", "heat", "learned", "learned:roles", "fitted")  # measured by default
+
+
+def run_method(m, sk, spec: str):
+    """`skin` by a method spec: a method name, or 'learned:roles' (the role conventions even where a
+    name prior applies)."""
+    from diffrig import skin as S
+
+    method, _, prior = spec.partition(":")
+    return S.skin(m, sk, method, prior=prior or "auto")
 
 
 def bench(char, poses: int, methods=METHODS, keep=None) -> dict:
@@ -141,7 +155,12 @@ def bench(char, poses: int, methods=METHODS, keep=None) -> dict:
                  "weighted_joints": int((G > 0).any(axis=0).sum()), "poses": poses, "methods": {}}
     for method in methods:
         try:
-            w, t = timed(lambda: S.skin(m, sk, method), runs=1 if method == "fitted" else 3)
+            if method == "fitted":  # one call (its time includes compiling the fit for this skeleton)
+                t0 = time.perf_counter()
+                w, t = run_method(m, sk, method), None
+                t = time.perf_counter() - t0
+            else:
+                w, t = timed(lambda: run_method(m, sk, method), runs=3)
         except Exception as exc:  # a crash is a result here: counted, never hidden
             res["methods"][method] = {"error": f"{type(exc).__name__}: {exc}"}
             continue
@@ -222,30 +241,32 @@ def worst_picture(kept: dict, results: dict, method: str, path: Path, count: int
     plt.close(fig)
 
 
-LABELS = {"nearest": "nearest joint", "heat": "bone heat", "auto": "default (auto)", "fitted": "fitted",
+LABELS = {"nearest": "nearest joint", "heat": "bone heat", "learned": "learned", "learned:roles": "learned, roles only",
+          "auto": "default (auto)", "fitted": "fitted",
           "pinocchio_heat": "Pinocchio heat, same skeleton", "pinocchio_own_skeleton": "Pinocchio, own skeleton"}
 
 
 def summarise(results: dict, methods) -> dict:
+    from diffrig import skin as S
+
     meshes = results["meshes"]
     ok = lambda r, k: "mean_pct" in r["methods"].get(k, {})
     out: dict = {"crashes": {k: [n for n, r in meshes.items() if "error" in r["methods"].get(k, {})]
-                             for k in methods}}
+                             for k in methods}, "default": S.DEFAULT}
+    keys = ("mean_pct", "l1", "precision", "recall")
     for split in ("tuning", "validation", "all"):
         names = [n for n, r in meshes.items() if split in ("all", r["split"])]
-        out[split] = {k: {"mean_pct": statistics.mean(meshes[n]["methods"][k]["mean_pct"] for n in names),
-                          "l1": statistics.mean(meshes[n]["methods"][k]["l1"] for n in names)}
+        out[split] = {k: {q: statistics.mean(meshes[n]["methods"][k][q] for n in names) for q in keys}
                       for k in methods if names and all(ok(meshes[n], k) for n in names)}
         out[split]["characters"] = len(names)
-    both = [n for n, r in meshes.items() if ok(r, "heat") and ok(r, "nearest")]
-    out["heat_worse_than_nearest"] = [n for n in both if meshes[n]["methods"]["heat"]["mean_pct"]
-                                      > meshes[n]["methods"]["nearest"]["mean_pct"]]
-    if "auto" in methods:
-        out["auto_worse_than_nearest"] = [n for n, r in meshes.items() if ok(r, "auto") and ok(r, "nearest")
-                                          and r["methods"]["auto"]["mean_pct"] > r["methods"]["nearest"]["mean_pct"]]
-    big = [r["methods"]["heat"]["warm_s"] for r in meshes.values() if ok(r, "heat") and r["vertices"] > LARGE
-           and r["category"] == "makehuman"]
-    out["heat_13k_s"] = statistics.median(big) if big else None
+    out["worse_than_nearest"] = {k: [n for n, r in meshes.items() if ok(r, k) and ok(r, "nearest")
+                                     and r["methods"][k]["mean_pct"] > r["methods"]["nearest"]["mean_pct"]]
+                                 for k in methods if k != "nearest"}
+    out["heat_worse_than_nearest"] = out["worse_than_nearest"].get("heat", [])
+    for k in ("heat", S.DEFAULT):
+        big = [r["methods"][k]["warm_s"] for r in meshes.values() if ok(r, k) and r["vertices"] > LARGE
+               and r["category"] == "makehuman" and r["joints"] < 100]
+        out[f"{k}_13k_s"] = statistics.median(big) if big else None
     return out
 
 
@@ -253,10 +274,12 @@ def render(results: dict, methods) -> str:
     def f(x, nd=3):
         return "–" if x is None else f"{x:.{nd}f}"
 
+    s = results["summary"]
     cols = list(methods) + ["pinocchio_heat"]
     head = "| character | split | vertices | " + " | ".join(LABELS.get(k, k) for k in cols) + " |"
-    rows = ["Deformation error, mean over vertices and 20 random poses (% of height) / weight L1 against the "
-            "artist's (or MakeHuman's) weights; ✗ = crashed.", "", head, "|" + "---|" * (len(cols) + 3)]
+    rows = ["Deformation error, mean over vertices and 20 random poses ≤ 40° (% of height) / weight L1 against "
+            "the artist's (or MakeHuman's) weights, on each character's ground-truth skeleton; ✗ = crashed.", "",
+            head, "|" + "---|" * (len(cols) + 3)]
     for split in ("tuning", "validation"):
         for name, r in results["meshes"].items():
             if r["split"] != split:
@@ -266,24 +289,106 @@ def render(results: dict, methods) -> str:
                 v = r["methods"].get(k)
                 cells.append("–" if v is None else "✗" if "error" in v else f"{f(v['mean_pct'])} / {f(v.get('l1'), 2)}")
             rows.append(f"| {name} | {split} | {r['vertices']} | " + " | ".join(cells) + " |")
-    s = results["summary"]
-    lines = ["\n".join(rows), "", "| split | characters | " + " | ".join(LABELS.get(k, k) + " (%H / L1)" for k in methods)
-             + " |", "|---|---|" + "---|" * len(methods)]
+    lines = ["\n".join(rows), "", "Mean over characters: deformation error (%H) / weight L1 / influence precision / "
+             "recall (weight > 0.01).", "",
+             "| split | characters | " + " | ".join(LABELS.get(k, k) for k in methods) + " |",
+             "|---|---|" + "---|" * len(methods)]
     for split in ("tuning", "validation", "all"):
         lines.append(f"| {split} | {s[split]['characters']} | " + " | ".join(
-            f"{f(s[split][k]['mean_pct'])} / {f(s[split][k]['l1'], 2)}" if k in s[split] else "–" for k in methods) + " |")
-    prec = ["", "Influence precision / recall (weight > 0.01), mean over characters: " + ", ".join(
-        f"{LABELS.get(k, k)} {statistics.mean(r['methods'][k]['precision'] for r in results['meshes'].values() if 'precision' in r['methods'].get(k, {})):.2f}"
-        f" / {statistics.mean(r['methods'][k]['recall'] for r in results['meshes'].values() if 'recall' in r['methods'].get(k, {})):.2f}"
-        for k in methods if any('precision' in r['methods'].get(k, {}) for r in results['meshes'].values())) + "."]
+            " / ".join(f(s[split][k][q], 3 if q == "mean_pct" else 2) for q in ("mean_pct", "l1", "precision", "recall"))
+            if k in s[split] else "–" for k in methods) + " |")
     crash = ", ".join(f"{LABELS.get(k, k)} {len(v)}" for k, v in s["crashes"].items())
-    tail = [f"Crashes: {crash}. Bone heat worse than nearest joint on: {', '.join(s['heat_worse_than_nearest']) or 'none'}."]
-    if "auto_worse_than_nearest" in s:
-        tail.append(f"Default worse than nearest joint on: {', '.join(s['auto_worse_than_nearest']) or 'none'}.")
-    if s.get("heat_13k_s"):
-        tail.append(f"Bone heat warm on the 13k-vertex MakeHuman meshes: {s['heat_13k_s']:.2f} s (median).")
-    tail.append("Machine: " + results["machine"] + ". Worst deformations: `skin_worst.png`.")
-    return "\n".join(lines + prec + ["", " ".join(tail)])
+    worse = "; ".join(f"{LABELS.get(k, k)}: {', '.join(v) or 'none'}" for k, v in s["worse_than_nearest"].items())
+    tail = [f"Crashes: {crash}. Worse than nearest joint on: {worse}.",
+            f"Default ('auto'): {LABELS.get(s['default'], s['default'])}."]
+    for k in ("heat", s["default"]):
+        if s.get(f"{k}_13k_s"):
+            tail.append(f"{LABELS.get(k, k)} warm on the 13k-vertex MakeHuman meshes: {s[f'{k}_13k_s']:.2f} s (median).")
+    tail.append("Machine: " + results["machine"] + ". Worst deformations of the default: `skin_worst.png`.")
+    return "\n".join(lines + ["", " ".join(tail)])
+
+
+# ---------------------------------------------------------------------- learning the role conventions
+GRID = ((0.02, False), (0.05, False), (0.2, False), (0.05, True))  # (ridge, a sharpness per role)
+
+
+def convention_examples(chars) -> dict:
+    """name → (example for `conventions_loss`, source, roles, bone heat) for every character in
+    `chars`, from bone heat on its ground-truth skeleton and its artist's weights."""
+    from diffrig import skin as S
+    from diffrig.skin import conventions as C
+
+    out = {}
+    for c in chars:
+        m, sk, G, _ = ground_truth(c)
+        p = m.from_input(sk.positions)
+        roles = C.roles_of(sk, p)
+        heat = S.skin(m, sk, "heat").matrix
+        out[c.name] = (C.example(m.vertices, heat, sk.parents, p, G[first_input(m)], roles), c.source, roles, heat)
+    return out
+
+
+def learn_from(examples: dict, names, ridge: float, role_sharpness: bool, info: dict | None = None):
+    from diffrig.skin import conventions as C
+
+    ex = C.shared_by_source([examples[n][0] for n in names], [examples[n][1] for n in names])
+    return C.learn_conventions(ex, ridge=ridge, role_sharpness=role_sharpness,
+                               source={"sources": sorted({examples[n][1] for n in names}),
+                                       "ridge": ridge, "role_sharpness": role_sharpness, **(info or {})})
+
+
+def learn_conventions(out: Path) -> int:
+    """Learn the shipped role conventions from the TUNING sources: each setting of `GRID` is scored
+    leave-one-source-out over them (learned without a source, measured on it: 20 poses, seed 0);
+    the best is learned on all of them and written to diffrig/data/skin_conventions.json; the
+    scores go to OUT/skin_conventions.{md,json}."""
+    from diffrig import skin as S
+    from diffrig.skin import conventions as C
+    from diffrig.skin import metrics as MT
+
+    chars = [c for c in rigged().values() if c.split == "tuning"]
+    examples = convention_examples(chars)
+    truth = {c.name: ground_truth(c) for c in chars}
+    sources = sorted({c.source for c in chars})
+
+    def held_out_error(conv, c) -> float:
+        m, sk, G, vin = truth[c.name]
+        T = MT.random_poses(sk.parents, sk.positions, 20, 40.0, seed=0)
+        W = conv.apply(examples[c.name][3], examples[c.name][2])[m.input_to_vertex]
+        return MT.deformation_error(vin, W, G, T, float(np.ptp(vin[:, 1])))["mean_pct"]
+
+    table = {}
+    for ridge, per_role in GRID:
+        key = f"ridge {ridge}, {'a sharpness per role' if per_role else 'one sharpness'}"
+        errs = {}
+        for src in sources:
+            conv = learn_from(examples, [c.name for c in chars if c.source != src], ridge, per_role)
+            errs.update({c.name: held_out_error(conv, c) for c in chars if c.source == src})
+        table[key] = {"ridge": ridge, "role_sharpness": per_role, "characters": errs,
+                      "mean_pct": statistics.mean(errs.values()),
+                      "by_source": {s: statistics.mean(e for n, e in errs.items() if examples[n][1] == s)
+                                    for s in sources}}
+        print(f"bench_skin: {key}: held out {table[key]['mean_pct']:.4f} %H", file=sys.stderr)
+    best = min(table, key=lambda k: table[k]["mean_pct"])
+    b = table[best]
+    conv = learn_from(examples, [c.name for c in chars], b["ridge"], b["role_sharpness"],
+                      {"leave_one_source_out_pct": round(b["mean_pct"], 4)})
+    conv.save(C.SHIPPED)
+    heat_err = {c.name: held_out_error(C.Conventions({}, {}), c) for c in chars}
+    rows = ["Role conventions, leave-one-source-out over the tuning sources (learned without a source, "
+            "deformation error on it, %H, 20 random poses ≤ 40°, seed 0; mean over its characters).", "",
+            "| setting | " + " | ".join(sources) + " | mean over characters |", "|---|" + "---|" * (len(sources) + 1),
+            "| bone heat (no conventions) | " + " | ".join(
+                f"{statistics.mean(e for n, e in heat_err.items() if examples[n][1] == s):.3f}" for s in sources)
+            + f" | {statistics.mean(heat_err.values()):.3f} |"]
+    for k, v in table.items():
+        rows.append(f"| {k}{' (chosen)' if k == best else ''} | " + " | ".join(f"{v['by_source'][s]:.3f}" for s in sources)
+                    + f" | {v['mean_pct']:.3f} |")
+    from bench_rig import publish
+
+    publish({"settings": table, "heat": heat_err, "chosen": best, "shipped": conv.to_dict()}, "\n".join(rows),
+            out, "skin_conventions", "Skin conventions by role: leave-one-source-out", "skin_conventions", False)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -296,10 +401,14 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--readme", action="store_true")
+    ap.add_argument("--learn-conventions", action="store_true",
+                    help="learn the shipped role conventions from the tuning sources instead (see learn_conventions)")
     args = ap.parse_args(argv)
     if not (DATA / "README.md").exists():
         print(f"bench_skin: ../shared/data not found at {DATA}", file=sys.stderr)
         return 2
+    if args.learn_conventions:
+        return learn_conventions(Path(args.out))
     chars = rigged()
     names = args.meshes or list(chars)
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
@@ -312,7 +421,9 @@ def main(argv=None) -> int:
     results["summary"] = summarise(results, args.methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    worst = "auto" if "auto" in args.methods else args.methods[-1]
+    from diffrig import skin as S
+
+    worst = S.DEFAULT if S.DEFAULT in args.methods else args.methods[-1]
     worst_picture(kept, results, worst, out / "skin_worst.png")
     from bench_rig import publish
 

@@ -86,3 +86,61 @@ def test_heat_beats_nearest_joint_on_game_characters(name):
     err = {k: MT.deformation_error(vin, skin(m, sk, k).for_input(m), G, T, height)["mean_pct"]
            for k in ("nearest", "heat")}
     assert err["heat"] < 0.8 * err["nearest"], err
+
+
+@pytest.mark.parametrize("name", ["q_cyberpunk_enemy_2legs", "q_mech_finn_frog", "q_mech_george"])
+def test_default_and_heat_beat_nearest_joint_on_robots_of_rigid_parts(name):
+    """Robots made of separate rigid parts, whose leaf joints (lower legs, feet) carry whole parts."""
+    from diffrig.skin import DEFAULT
+
+    m, sk, G, vin = _artist(f"meshes/robot/{name}/{name}.obj", f"meshes/robot/{name}/{name}_rig.txt")
+    height = float(np.ptp(vin[:, 1]))
+    T = MT.random_poses(sk.parents, sk.positions, 20, 40.0, seed=0)
+    err = {k: MT.deformation_error(vin, skin(m, sk, k).for_input(m), G, T, height)["mean_pct"]
+           for k in ("nearest", "heat", DEFAULT)}
+    assert err["heat"] < err["nearest"] and err[DEFAULT] < err["nearest"], err
+
+
+def _write_obj(path, v, f):
+    with open(path, "w") as fh:
+        fh.writelines(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in v)
+        fh.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f)
+
+
+def test_cli_skin_on_awkward_inputs_exits_0_or_2_in_one_line(tmp_path):
+    """`diffrig skin MESH --skeleton RIG` on a robot of 21 open parts, on a mesh with debris (an
+    isolated vertex, a zero-area face), with a skeleton outside the mesh and with a one-joint
+    skeleton: weights (exit 0) or one line (exit 2), never a traceback."""
+    import json
+    import subprocess
+    import sys
+
+    v, f = tube()
+    n = len(v)
+    v = np.concatenate([v, [[1.0, 0.5, 0.0], [1.0 + 1e-9, 0.5, 0.0], [1.0, 0.5 + 1e-9, 0.0]],
+                        [[0.5, 0.0, 0.0], [0.7, 0.0, 0.0], [0.9, 0.0, 0.0]]])
+    f = np.concatenate([f, [[n, n + 1, n + 2], [n + 3, n + 4, n + 5]]])
+    _write_obj(tmp_path / "debris.obj", v, f)
+    bar = bar_skeleton()
+    far = Skeleton(bar.names, bar.parents, bar.positions + [0.0, 50.0, 0.0])
+    one = Skeleton(("only",), (-1,), bar.positions[:1])
+    for name, sk in (("bar", bar), ("far", far), ("one", one)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(sk.to_dict()))
+    robot = "meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs"
+    cases = [(shared_file(robot + ".obj"), shared_file(robot + "_rig.txt"), (0,)),
+             (tmp_path / "debris.obj", tmp_path / "bar.json", (0,)),
+             (tmp_path / "debris.obj", tmp_path / "far.json", (0, 2)),
+             (tmp_path / "debris.obj", tmp_path / "one.json", (0, 2))]
+    for k, (mesh, rig, codes) in enumerate(cases):
+        out = tmp_path / f"out{k}"
+        r = subprocess.run([sys.executable, "-m", "diffrig.cli", "skin", str(mesh), "--skeleton", str(rig),
+                            "-o", str(out)], capture_output=True, text=True, timeout=600)
+        assert r.returncode in codes and "Traceback" not in r.stderr, (mesh, rig, r.stderr[-2000:])
+        if r.returncode == 0:
+            w = np.load(out / "weights.npz")
+            rows = np.zeros(int(w["vertex"].max()) + 1)
+            np.add.at(rows, w["vertex"], w["weight"])
+            present = rows > 0  # (an input vertex no face uses has no weights)
+            assert np.allclose(rows[present], 1.0, atol=1e-4) and present.mean() > 0.9, (mesh, rig)
+        else:
+            assert len(r.stderr.strip().splitlines()) == 1, r.stderr

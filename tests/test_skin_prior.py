@@ -83,12 +83,11 @@ def test_fitted_starts_from_the_prior_asked_for(bent_bar, tmp_path):
     prior = learn_prior(m, sk, G, name="bar", max_steps=200)
     plain = skin(m, sk, "fitted", prior=None)
     with_prior = skin(m, sk, "fitted", prior=prior)
-    assert plain.diagnostics["fit"]["prior"]["name"] is None
-    assert with_prior.diagnostics["fit"]["prior"]["name"] == "bar"
+    assert plain.diagnostics["conventions"]["name"] is None
+    assert with_prior.diagnostics["conventions"]["name"] == "bar"
     assert _error(m, sk, with_prior.matrix, G) < 0.6 * _error(m, sk, plain.matrix, G)
-    # 'auto' fits where a prior applies and is bone heat elsewhere
-    assert skin(m, sk, "auto", prior=prior).method == "fitted"
-    assert skin(m, sk, "auto").method == "heat"  # no shipped prior names root/mid/tip
+    # no shipped name prior names root/mid/tip_end: the role conventions apply
+    assert skin(m, sk, "learned").diagnostics["conventions"]["name"] == "roles"
     np.testing.assert_allclose(with_prior.matrix.sum(1), 1.0, atol=1e-5)
     assert ((with_prior.matrix > 0).sum(1) <= 4).all()
 
@@ -139,7 +138,7 @@ def test_cli_refuses_a_bad_prior_before_any_work(tmp_path, small_mesh_path):
     rig = tmp_path / "bar.json"
     rig.write_text(json.dumps(SkinPrior("bar", 1.0, {"root": 0.0}).to_dict()))
     cases = [(["--method", "fitted", "--prior", str(tmp_path / "nope.json")], "cannot read"),
-             (["--method", "heat", "--prior", str(rig)], "only applies to --method fitted"),
+             (["--method", "heat", "--prior", str(rig)], "only applies to --method learned or fitted"),
              (["--method", "fitted", "--prior", str(rig)], "no bias for joint")]
     for extra, problem in cases:
         out = tmp_path / "out"
@@ -164,7 +163,7 @@ def test_shipped_prior_on_held_out_makehuman_shapes():
     err = lambda W: MT.deformation_error(vin, W, G, T, height)["mean_pct"]
     heat = skin(m, sk, "heat")
     fitted = skin(m, sk, "fitted")
-    assert fitted.diagnostics["fit"]["prior"]["name"] == "mh_base"
+    assert fitted.diagnostics["conventions"]["name"] == "mh_base"
     e_heat, e_fit = err(heat.for_input(m)), err(fitted.for_input(m))
     assert e_fit <= 0.7 * e_heat, (e_fit, e_heat)
     shipped_w = load_prior("mh_base").apply(heat.matrix, sk.names)

@@ -117,12 +117,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _skin_arguments(p) -> None:
-    p.add_argument("--method", choices=("nearest", "heat", "fitted"), default=None,
-                   help="skin weights: nearest (rigid, the seed app's), heat (bone heat) or fitted (heat with "
-                        "an example rig's conventions, refined over sampled poses); default: the best measured "
-                        "against artists' weights, fitted where a shipped prior names every joint, else heat")
+    p.add_argument("--method", choices=("nearest", "heat", "learned", "fitted"), default=None,
+                   help="skin weights: nearest (rigid, the seed app's), heat (bone heat), learned (heat with "
+                        "skin conventions learned across artists by joint role, or a shipped prior's) or fitted "
+                        "(learned, refined over sampled poses); default: 'auto', diffrig.skin.DEFAULT, the best "
+                        "measured on artists the conventions never saw")
     p.add_argument("--prior", metavar="NAME|PATH", default="auto",
-                   help="fitted only: the skin-weight conventions to start from, learned from an example rig "
+                   help="learned and fitted only: the skin-weight conventions to start from, learned from an example rig "
                         "(a prior JSON, a shipped prior's name, 'none', or 'auto': a shipped prior that names "
                         "every joint, e.g. mh_base for MakeHuman's CMU rig; the default)")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary on stdout")
@@ -217,14 +218,14 @@ def _rig_with(args, solver) -> int:
 
 def _prior_argument(args, names):
     """(the --prior to pass on, a one-line problem or None), checked before any work is done; also
-    settles the default --method: 'auto' (fitted where a shipped prior names every joint, else heat,
-    decided by the skin stage), fitted with a prior file, heat with --prior none."""
+    settles the default --method: 'auto' (`diffrig.skin.DEFAULT`), fitted with a prior file, heat
+    with --prior none."""
     if args.method is None:
         args.method = {"auto": "auto", "none": "heat"}.get(args.prior, "fitted")
     if args.prior in ("auto", "none"):
         return (None if args.prior == "none" else "auto"), None
-    if args.method != "fitted":
-        return None, f"--prior {args.prior}: a prior only applies to --method fitted"
+    if args.method not in ("learned", "fitted"):
+        return None, f"--prior {args.prior}: a prior only applies to --method learned or fitted"
     from .skin.prior import load_prior, resolve
 
     try:

@@ -23,8 +23,7 @@ from .skeleton import LANDMARKS, Skeleton, humanoid
 
 RIG_FORMAT = "diffrig-rig/1"
 STAGES = ("load", "discretize", "embed", "refine", "skin")
-DEFAULT_SKIN = "auto"  # the best measured against artists' weights (benchmarks/bench_skin.py): fitted
-# where a shipped skin prior names every joint, else heat (diffrig's own template: heat)
+DEFAULT_SKIN = "auto"  # diffrig.skin.DEFAULT: the best measured on validation sources (bench_skin.py)
 
 
 class RigError(ValueError):

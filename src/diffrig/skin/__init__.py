@@ -1,10 +1,13 @@
 """Skin stage: skin weights for any joint tree inside a mesh.
 
 Methods: `nearest` (the seed app's rigid nearest-joint binding, kept as a reference), `heat` (bone
-heat, Baran & Popović 2007) and `fitted` (bone heat, with an artist's conventions learned from an
-example rig where one fits the skeleton (`prior.py`), refined by a JAX objective over sampled poses;
-see `fit.py`). All return `Weights` on the welded mesh's vertices; `Weights.for_input` maps them to
-the input file's vertex order and `Weights.top` gives glTF's ≤ 4 influences.
+heat, Baran & Popović 2007, on the segments of `bones.py`), `learned` (bone heat with skin conventions
+learned across artists by the joints' anatomical roles, `conventions.py`; or, where a shipped prior
+names every joint, that artist's own, `prior.py`) and `fitted` (`learned` refined by a JAX objective
+over sampled poses, `fit.py`). `DEFAULT` is the one that measures best on the validation sources
+(benchmarks/bench_skin.py); 'auto' means it everywhere (`skin`, `pipeline.rig`, `diffrig rig/skin`).
+All return `Weights` on the welded mesh's vertices; `Weights.for_input` maps them to the input
+file's vertex order and `Weights.top` gives glTF's ≤ 4 influences.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from .bones import Bones, skin_bones
 from .heat import bone_heat, normalise
 from .nearest import nearest_joint
 
-METHODS = ("nearest", "heat", "fitted")
+METHODS = ("nearest", "heat", "learned", "fitted")
+DEFAULT = "learned"  # what 'auto' means: the best on the validation sources (benchmarks/results/skin.md)
 VISIBILITY_RESOLUTION = 64  # grid of the depth field used for the visibility test
 
 
@@ -73,28 +77,22 @@ def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION, g
     return grid.depth_at, 0.5 * grid.spacing
 
 
-def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float = 3.0,
+def skin(mesh, skeleton, method: str = "auto", *, positions=None, heat: float = 3.0,
          fit_options: dict | None = None, grid=None, prior="auto", operators=None) -> Weights:
     """Skin weights for `skeleton` inside `mesh` (a `diffrig.Mesh`).
 
     skeleton: any `Skeleton`; its positions are in the mesh's INPUT coordinates unless `positions`
-    (normalised frame) is given. method: 'nearest', 'heat', 'fitted', or 'auto' (the best measured
-    against artists' weights: 'fitted' where `prior` resolves to a prior, else 'heat'). grid: a
-    depth grid of the mesh already at hand (normalised frame; `rig` passes its discretization's)
-    for the visibility test, saving the coarse one otherwise made for it. prior ('fitted', 'auto'):
-    a `prior.SkinPrior`, a prior's name or JSON path, 'auto' (a shipped prior naming every joint,
-    if any) or None; the fit starts from, and stays close to, bone heat with the prior's
-    conventions applied (see prior.py). operators: the mesh's `heat.heat_operators`, if already at
-    hand (`rig` makes them while the refinement solves).
+    (normalised frame) is given. method: one of `METHODS`, or 'auto' (`DEFAULT`). grid: a depth
+    grid of the mesh already at hand (normalised frame; `rig` passes its discretization's) for the
+    visibility test, saving the coarse one otherwise made for it. prior ('learned', 'fitted'): the
+    conventions applied to bone heat: 'auto' (a shipped name prior naming every joint, else the
+    shipped role conventions), 'roles' (the role conventions), a `prior.SkinPrior`, a name prior's
+    name or JSON path, or None (none: plain heat). operators: the mesh's `heat.heat_operators`, if
+    already at hand (`rig` makes them while the refinement solves).
     """
     if method not in METHODS + ("auto",):
         raise ValueError(f"unknown skinning method '{method}' (expected one of {', '.join(METHODS)} or auto)")
-    chosen, why = None, "no prior asked for"
-    if method in ("fitted", "auto"):
-        from .prior import resolve
-
-        chosen, why = resolve(prior, skeleton.names)
-        method = "fitted" if chosen is not None or method == "fitted" else "heat"
+    method = DEFAULT if method == "auto" else method
     p = mesh.from_input(skeleton.positions) if positions is None else np.asarray(positions, float)
     v, f = mesh.vertices, mesh.faces
     if method == "nearest":
@@ -105,12 +103,31 @@ def skin(mesh, skeleton, method: str = "fitted", *, positions=None, heat: float 
     diag["leaf_extensions"] = [skeleton.names[j] for j in bones.owner[bones.extension]]
     if method == "heat":
         return Weights(w, skeleton.names, "heat", diag)
+    start, conv = conventions_for(w, skeleton, p, prior)
+    if method == "learned":
+        return Weights(start, skeleton.names, "learned", {**diag, "method": "learned", "conventions": conv})
     from .fit import FitOptions, fit_weights
 
-    start = w if chosen is None else chosen.apply(w, skeleton.names)
     wf, fdiag = fit_weights(v, f, skeleton.parents, p, start, bones, FitOptions(**(fit_options or {})))
-    fdiag["prior"] = {"name": chosen.name if chosen else None, "why": why}
-    return Weights(wf, skeleton.names, "fitted", {**diag, "method": "fitted", "fit": fdiag})
+    return Weights(wf, skeleton.names, "fitted", {**diag, "method": "fitted", "conventions": conv, "fit": fdiag})
 
 
-__all__ = ["Weights", "Bones", "METHODS", "skin", "skin_bones", "bone_heat", "nearest_joint", "normalise"]
+def conventions_for(heat_w, skeleton, positions, prior="auto"):
+    """(bone-heat weights with the conventions `prior` names applied, what was applied and why);
+    see `skin`'s prior."""
+    from .prior import resolve
+
+    if prior is None or prior == "none":
+        return heat_w, {"name": None, "why": "no conventions asked for"}
+    if prior != "roles":
+        chosen, why = resolve(prior, skeleton.names)
+        if chosen is not None:
+            return chosen.apply(heat_w, skeleton.names), {"name": chosen.name, "why": why}
+    from .conventions import load_conventions, roles_of
+
+    roles = roles_of(skeleton, positions)
+    return load_conventions().apply(heat_w, roles), {"name": "roles", "why": "learned across artists, by role",
+                                                     "roles": list(roles)}
+
+
+__all__ = ["Weights", "Bones", "METHODS", "DEFAULT", "skin", "conventions_for", "skin_bones", "bone_heat", "nearest_joint", "normalise"]

@@ -16,7 +16,8 @@ a leaf whose name ends in `end` after a separator or as a capitalised word owns 
 A joint well outside the mesh is a control, not a deforming joint (game rigs' root at the floor, IK
 targets and pole vectors, Blender's MASTER bone): no segment starts or ends at it, so it takes no
 weight and its shortcut bones (root → IK foot) do not pull the limbs they cross. Should every joint
-be outside (a skeleton in another frame), all segments are kept.
+be outside (a skeleton in another frame), all segments are kept; should there be no segment at all
+(a single joint), every joint is a point.
 """
 
 from __future__ import annotations
@@ -99,6 +100,9 @@ def skin_bones(parents, positions, vertices, faces, names=None, *, leaf_length: 
     start.append(pos[leaves])
     end.append(tips)
     owner.append(leaves)
+    if sum(len(o) for o in owner) == 0:  # nothing to bind to (one joint, only tails): every joint a point
+        start, end, owner, leaves = [pos], [pos], [np.arange(len(pos))], np.zeros(0, np.int64)
+        child = np.arange(len(pos))
     return Bones(np.concatenate(start), np.concatenate(end), np.concatenate(owner),
                  np.r_[np.zeros(len(child), bool), np.ones(len(leaves), bool)])
 
