@@ -2,12 +2,13 @@
 
 Every foot joint (ankle = heel, toe) has its own contacts, so a heel that lifts while the toe stays
 down (heel-off) and a run's flight phase (no joint planted) come out as the actor's feet do them.
-Thresholds are in seconds and in fractions of the actor's height, never in frames, so a clip at
-30 fps and one at 120 fps give the same contacts.
+Thresholds are in seconds and in fractions of the actor's height, never in frames, and speed is
+also measured over a fixed span of time, so a clip at 30 fps and the same at 120 fps give about the
+same contacts.
 
 The goal of a target foot joint is its free path (where the proportional character would put it)
-plus an offset that holds it at its anchor (the mean of its free path over the contact) while
-planted; the offset is interpolated across the gaps between contacts and faded in and out with a
+plus an offset that holds it at its anchor (the mean of its free path over the contact, moved to
+where the foot bone can also hold the foot's other joint) while planted; the offset is interpolated across the gaps between contacts and faded in and out with a
 smoothstep over RAMP_S, so a contact starts and ends without a jump in position or speed.
 """
 

@@ -262,8 +262,12 @@ def _exported(folder: str):
     return jax.jit(jax.export.deserialize(bytearray(blob)).call)
 
 
+COMPILE_OPTIONS = {"xla_backend_optimization_level": 0}  # halves the compile; the run is as fast
+
+
 def _polisher():
-    """The compiled chunk solve: the exported copy where AOT_ENV names a folder, else jitted."""
+    """The compiled chunk solve: from the exported copy where AOT_ENV names a folder, else traced
+    here; compiled with COMPILE_OPTIONS where the backend takes them."""
     if "fn" not in _POLISH:
         import jax
 
@@ -273,7 +277,12 @@ def _polisher():
                 fn = _exported(os.environ[AOT_ENV])
             except Exception:  # noqa: BLE001 - any failure falls back to the jitted solve
                 fn = None
-        _POLISH["fn"] = fn or jax.jit(_solve_chunk)
+        fn = fn or jax.jit(_solve_chunk)
+        lowered = fn.lower(_spec())
+        try:
+            _POLISH["fn"] = lowered.compile(COMPILE_OPTIONS)
+        except Exception:  # noqa: BLE001 - an option this backend does not know
+            _POLISH["fn"] = lowered.compile()
     return _POLISH["fn"]
 
 
