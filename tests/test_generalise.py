@@ -259,3 +259,31 @@ def test_forearms_split_apart_are_found():
         tip = r.mesh.from_input(_joint(r, f"{side}_hand_end")[None])[0]
         assert np.linalg.norm(tip - moved) < 0.05 * height, side
     _sides_ok(r)
+
+
+@pytest.mark.parametrize("relative", [T_POSE, "meshes/cesium/CesiumMan.obj", MULTIPART])
+@pytest.mark.parametrize("degrees", [10.0, -7.0])
+def test_character_leaning_to_its_side_rigs_like_the_upright_one(relative, degrees):
+    """Augmentation 'small tilts': the character rolled about the forward axis. It is levelled by
+    its mirror plane, rigged, and the joints come back in the file's (tilted) frame, within 3 % of
+    the height of the upright rig's joints tilted the same way."""
+    from diffrig.mesh import mesh_from_arrays, read_arrays
+
+    v, f = read_arrays(str(shared_file(relative)))
+    base = diffrig.rig(mesh_from_arrays(v, f, path="upright.obj"), skin=None)
+    t = np.radians(degrees)
+    turn = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1.0]])
+    centre = v.mean(axis=0)
+    r = diffrig.rig(mesh_from_arrays((v - centre) @ turn.T + centre, f, path="tilted.obj"), skin=None)
+    expected = (base.positions - centre) @ turn.T + centre
+    gap = np.linalg.norm(r.positions - expected, axis=1) / base.mesh.height
+    assert gap.max() < 0.03, dict(zip(r.skeleton.names, gap.round(3)))
+    assert any("levelled" in x for x in r.diagnostics["mesh"]["repairs"])
+
+
+def test_upright_characters_are_not_levelled():
+    from diffrig.tilt import ROLL_GAIN, ROLL_MIN, roll
+
+    for relative in (T_POSE, MULTIPART, DRESS):
+        theta, gain = roll(diffrig.load_mesh(shared_file(relative)).vertices)
+        assert abs(theta) < ROLL_MIN or gain > ROLL_GAIN, relative

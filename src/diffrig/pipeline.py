@@ -20,6 +20,7 @@ from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
 from .mesh import HEAD_DOUBT, Mesh, MeshError, load_mesh, orientation_rotation, settle_head, turned
 from .skeleton import LANDMARKS, Skeleton, humanoid
+from .tilt import level
 
 RIG_FORMAT = "diffrig-rig/1"
 STAGES = ("load", "discretize", "embed", "refine", "skin")
@@ -105,8 +106,9 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     """Embed a skeleton in a humanoid mesh and skin it.
 
     mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
-    (default: `humanoid()`); fix_orientation: rotate a mesh that lies down or faces away into +Y up,
-    facing +Z (otherwise such a mesh is refused); refine: run the JAX refinement after the A* search;
+    (default: `humanoid()`); fix_orientation: None (default) rotates a mesh that lies down, faces
+    away or leans to one side (`tilt.level`) into +Y up, facing +Z where the tests are sure; True
+    also where they are not; False never rotates; refine: run the JAX refinement after the A* search;
     skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods);
     skin_prior: for 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
     None, a name, a path or a SkinPrior);
@@ -122,6 +124,8 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     timings: dict = {}
     with _timed(timings, "load", progress):
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
+        if fix_orientation is not False and m.report is not None:
+            m = level(m)
     where = m.path or "<mesh>"
     with _timed(timings, "discretize", progress):
         try:
