@@ -18,7 +18,8 @@ squared norm (`energy(y, args)`). Summed over bones (10 samples each) and joints
   lie on it (rest poses are symmetric; set w_mirror = 0 for an asymmetric pose).
 
 After the solve, `calibrate` moves the landmark joints to where rig makers put them (limb joints to
-their cross-section's centroid plus learned offsets), in numpy, outside the differentiated solve.
+their cross-section's centroid plus learned offsets): `diff.calibration`, whose arithmetic is the
+same in numpy and in JAX, so `diffrig.diff.joints` differentiates what `diffrig.rig` returns.
 
 Leaf joints (tips on the surface) are held fixed; the unknowns `y` are the other joints. Because the
 solve uses optimistix's implicit adjoint, `jax.grad` of anything computed from the refined joints with
@@ -628,122 +629,19 @@ def prepare_solve(spec: list, n_params: int, max_steps: int = 100) -> bool:
     return True
 
 
-# Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
-# and CesiumMan are held out). Knees, elbows and ankles: the ground-truth joint relative to the
-# centroid of the limb's cross-section through the refined joint (the plane perpendicular to the
-# limb's chord, e.g. hip → ankle for the knee), in units of that section's radius, in the limb's frame
-# (along the chord, forward, lateral; the character's left side, mirrored for the right). Elbows sit
-# back and towards the shoulder, ankles behind the shin's centre. Shoulders (humerus heads, inside
-# the torso, no limb section): a fixed offset from the refined joint in units of the mesh height.
-# The root (hips) is centred in the pelvis's horizontal section, with no offset. The hip joints
-# (thigh heads) were tried and every correction made the held-out error worse, so they are left
-# alone. Measured effect in benchmarks/bench_rig.py and the README.
-SECTION_OFFSETS = {
-    "knee": (("hip", "ankle"), (-0.098, 0.155, -0.043)),
-    "elbow": (("shoulder", "wrist"), (-0.756, -0.543, -0.006)),
-    "ankle": (("knee", "ankle"), (0.027, -0.343, 0.043)),
-}
-HEIGHT_OFFSETS = {"shoulder": (0.0028, 0.0253, -0.0012)}
-LEVEL_CENTRED = ("hips", "neck")  # central joints moved to the centroid of their horizontal section
-# The other central joints go onto the midline (the centred hips' x; the refinement only pulls them
-# there softly, and left the spine 1.2-1.5 % of the height to one side on every MakeHuman shape), the
-# spine also onto the chord from the hips to the chest: in a wide torso the medial surface is a sheet,
-# and the refined spine wandered along it (7 % of the height into mh_base's belly, 5.5 % on
-# CesiumMan). Measured on the ground-truth spine curves in benchmarks/bench_rig.py ("torso").
-MIDLINE = ("chest", "head", "spine")  # the spine last: its chord ends at the corrected chest
-ON_CHORD = {"spine": ("hips", "chest")}
-
-
-def _limb_frame(chord: np.ndarray, sx: float) -> np.ndarray:
-    """Rows: along the chord, forward (+Z made perpendicular), lateral; x mirrored by sx."""
-    t = chord * np.array([sx, 1.0, 1.0])
-    t = t / np.linalg.norm(t)
-    fwd = np.array([0.0, 0.0, 1.0]) - t[2] * t
-    fwd /= max(np.linalg.norm(fwd), 1e-12)
-    return np.stack([t, fwd, np.cross(t, fwd)])
+from .diff.calibration import (HEIGHT_OFFSETS, LEVEL_CENTRED, MIDLINE, ON_CHORD,  # noqa: E402
+                               SECTION_OFFSETS)
 
 
 def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: np.ndarray,
               depth_at, sections: dict = SECTION_OFFSETS, heights: dict = HEIGHT_OFFSETS,
               level: tuple = LEVEL_CENTRED, midline: tuple = MIDLINE, chords: dict = ON_CHORD) -> np.ndarray:
-    """Move the joints named `left_<key>` / `right_<key>` (default template names) to where rig makers
-    put them (see SECTION_OFFSETS): limb joints to their cross-section's centroid plus the learned
-    offset × the section's radius, shoulders by the learned offset × the mesh height. All moves are
-    computed from the refined positions. A limb joint whose section does not enclose it (open or odd
-    meshes), whose section is also its mirror joint's (one loop around both legs: a skirt) or lies
-    towards the body's midline (an arm against the torso), is left alone; a move that would bring
-    a joint within a quarter of its depth of the surface is shortened (thin low-poly limbs). The
-    hips and the neck are moved to the centroid of their horizontal section; last, the other central
-    joints go onto the midline through the centred hips, the spine onto the chord from the hips to
-    the chest, unless that would take them out of the mesh. Templates without such names are
-    unchanged."""
-    from .mesh import enclosing_section
+    """The refined joints moved to where rig makers put landmark joints (`diff.calibration.plan`'s
+    moves), in numpy: the same arithmetic as the differentiable layer's (`diffrig.diff.joints`)."""
+    from .diff import calibration
 
-    x0 = np.asarray(positions, np.float64)
-    x = x0.copy()
-    height = float(np.ptp(vertices[:, 1]))
-    names = set(sk.names)
-    for key in level:
-        if key in names:
-            j = sk.index(key)
-            sec = enclosing_section(vertices, faces, x0[j], np.array([0.0, 1.0, 0.0]))
-            if sec is not None:
-                x[j] = _inside_step(x0[j], sec.centroid - x0[j], depth_at)
-    sides = (("left_", 1.0), ("right_", -1.0))
-    mid = float(x0[sk.index("hips"), 0]) if "hips" in names else 0.0
-    for key, ((a, b), off) in sections.items():
-        found = {}
-        for side, sx in sides:
-            if {side + key, side + a, side + b} <= names:
-                j = sk.index(side + key)
-                chord = x0[sk.index(side + b)] - x0[sk.index(side + a)]
-                sec = enclosing_section(vertices, faces, x0[j], chord)
-                # a limb's section stays on the limb's side of the body; one whose centroid is near
-                # the midline also holds the torso or the other limb (an arm resting on the hip)
-                if sec is not None and abs(sec.centroid[0] - mid) >= 0.5 * abs(x0[j, 0] - mid):
-                    found[side] = (j, chord, sx, sec)
-        if len(found) == 2:
-            (_, _, _, sl), (_, _, _, sr) = found.values()
-            if np.linalg.norm(sl.centroid - sr.centroid) < 0.5 * min(sl.radius, sr.radius):
-                continue  # one loop around both (legs in a skirt, knees together): no limb section
-        for j, chord, sx, sec in found.values():
-            mirror = np.array([sx, 1.0, 1.0])
-            step = sec.centroid - x0[j] + mirror * (_limb_frame(chord, sx).T @ (np.array(off) * sec.radius))
-            x[j] = _inside_step(x0[j], step, depth_at)
-    for side, sx in sides:
-        mirror = np.array([sx, 1.0, 1.0])
-        for key, off in heights.items():
-            if side + key in names:
-                j = sk.index(side + key)
-                x[j] = _inside_step(x0[j], mirror * np.array(off) * height, depth_at)
-    if "hips" in names:
-        from .mesh import surface_queries
-
-        inside = lambda q: bool(surface_queries(vertices, faces).inside(q[None])[0])
-        mid_x = x[sk.index("hips"), 0]
-        for key in midline:
-            if key not in names:
-                continue
-            j = sk.index(key)
-            target = x[j].copy()
-            if key in chords and set(chords[key]) <= names:
-                a, b = (x[sk.index(n)] for n in chords[key])
-                u = b - a
-                target = a + np.clip(np.dot(x[j] - a, u) / max(float(np.dot(u, u)), 1e-12), 0.0, 1.0) * u
-            target[0] = mid_x
-            moved = _inside_step(x[j], target - x[j], depth_at)
-            if inside(moved) or not inside(x[j]):  # never out of the mesh (a head at a thin neck's back)
-                x[j] = moved
-    return x
-
-
-def _inside_step(p: np.ndarray, step: np.ndarray, depth_at) -> np.ndarray:
-    """p + the longest of step × (1, 0.75, 0.5, 0.25) that keeps a quarter of p's depth, else p."""
-    depth = max(float(depth_at(p[None])[0]), 0.0)
-    for scale in (1.0, 0.75, 0.5, 0.25):
-        if float(depth_at((p + scale * step)[None])[0]) >= 0.25 * depth:
-            return p + scale * step
-    return p
+    cal = calibration.plan(positions, sk, vertices, faces, depth_at, sections, heights, level, midline, chords)
+    return calibration.apply(np.asarray(positions, np.float64), cal)
 
 
 def solve_arrays(params, data, y0, max_steps: int = 100) -> tuple:

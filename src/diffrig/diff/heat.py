@@ -1,0 +1,149 @@
+"""(b) Bone-heat skin weights as a differentiable function of the joint positions.
+
+    plan = heat.plan(vertices, faces, parents, joints, names, depth_at, tolerance)   # numpy, once
+    W = heat.bone_heat(joints, plan)            # (n_vertices, n_joints), jax.grad w.r.t. joints
+
+`skin.heat.bone_heat`'s system (−L + M H) w_j = M H p_j with the right-hand side and the diagonal
+written in JAX from the joints: every bone segment starts and ends at joints (a leaf's extension
+keeps its offset from the leaf), each vertex's distance to its candidate bones is a smooth function
+of them, and H_ii = Σ_b c / d_ib² over the visible nearest bones. Which bones are each vertex's
+candidates and which of them it sees is piecewise constant, decided in numpy at the plan's joints
+(`plan`), like the cells of a trilinear field. The solve is `sparse.solver`'s: SuperLU in a
+callback, its gradient from the same factor. Weights are clipped to [0, 1] and rows normalised.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from . import sparse
+
+
+class HeatPlan(NamedTuple):
+    """What bone heat holds fixed for one mesh and skeleton (numpy; a pytree). seg_a / seg_b: each
+    segment's start and end joints (seg_b = -1: a leaf's extension, ending at seg_a + tip);
+    order (n, k) / share (n, k): each vertex's candidate segments and whether it is heated by them;
+    isolated (n,): vertices without area (their rows are their nearest bones' shares, `nearest`);
+    floor: the smallest distance (1e-5 × the extent); system: the Laplacian (`sparse.System`)."""
+
+    mass: np.ndarray
+    vertices: np.ndarray
+    seg_a: np.ndarray
+    seg_b: np.ndarray
+    tip: np.ndarray
+    owner: np.ndarray
+    order: np.ndarray
+    share: np.ndarray
+    isolated: np.ndarray
+    nearest: np.ndarray
+    floor: np.ndarray
+    system: object
+    n_joints: int
+
+
+def _register():
+    import jax
+
+    def flatten(p):
+        return tuple(p[:11]), (p.system, p.n_joints)
+
+    def unflatten(aux, leaves):
+        return HeatPlan(*leaves, *aux)
+
+    try:
+        jax.tree_util.register_pytree_node(HeatPlan, flatten, unflatten)
+    except ValueError:
+        pass
+
+
+_register()
+
+
+def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *, heat: float = 3.0,
+         candidates: int = 8, operators=None, dtype=np.float64) -> HeatPlan:
+    """The discrete part of bone heat at `joints` (n_joints, 3; the mesh's frame), as
+    `skin.heat.bone_heat` decides it (nearest and tied candidates, visibility, components that no
+    bone sees heated by their nearest bones, isolated vertices)."""
+    from ..skin.bones import point_segment_distance, skin_bones
+    from ..skin.heat import SHARE, heat_operators, nearest_bone_weights, visibility
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    pos = np.asarray(joints, np.float64)
+    n_joints = len(pos)
+    ops = heat_operators(v, f) if operators is None else operators
+    bones = skin_bones(parents, pos, v, f, names)
+    seg_a = np.asarray(bones.owner, np.int64).copy()
+    seg_b = np.full(len(seg_a), -1, np.int64)
+    for s in np.flatnonzero(~bones.extension):
+        hit = np.flatnonzero((pos == bones.end[s]).all(axis=1) & (np.asarray(parents) == seg_a[s]))
+        seg_b[s] = hit[0]
+    tip = np.where((seg_b < 0)[:, None], bones.end - pos[seg_a], 0.0)
+    extent = float(np.ptp(v, axis=0).max())
+    dist, t = point_segment_distance(v, bones.start, bones.end)
+    dist = np.maximum(dist, 1e-5 * extent)
+    k = min(candidates, len(bones))
+    order = np.argsort(dist, axis=1)[:, :k]
+    d_k = np.take_along_axis(dist, order, 1)
+    tied = d_k <= SHARE * d_k[:, :1]
+    rows, cols_k = np.nonzero(tied)
+    b = order[rows, cols_k]
+    closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
+    share = np.zeros_like(tied)
+    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance)
+    seen = share.any(axis=1)
+    for c in np.unique(ops.components):
+        members = ops.components == c
+        if not seen[members].any():
+            share[members] = tied[members]
+    owner = bones.owner[order]
+    nearest = nearest_bone_weights(tied, d_k, owner, heat, n_joints)
+    fl = lambda a: np.asarray(a, dtype)
+    return HeatPlan(fl(ops.mass), fl(v), seg_a, seg_b, fl(tip), np.asarray(bones.owner, np.int64), order,
+                    fl(share), fl(ops.mass <= 0), fl(nearest), fl(1e-5 * extent),
+                    sparse.System(ops.laplacian), n_joints)
+
+
+def _segment_distance(p, a, b):
+    """|p − closest point of segment a → b| for broadcast (..., 3) arrays."""
+    import jax.numpy as jnp
+
+    ab = b - a
+    t = jnp.clip(((p - a) * ab).sum(-1) / jnp.maximum((ab * ab).sum(-1), 1e-30), 0.0, 1.0)
+    return jnp.sqrt(((p - a - t[..., None] * ab) ** 2).sum(-1) + 1e-30)
+
+
+def system(joints, p: HeatPlan, heat=3.0):
+    """(diagonal (n,), right-hand sides B (n, n_joints)) of the heat system at `joints`."""
+    import jax.numpy as jnp
+
+    start = joints[p.seg_a]
+    end = jnp.where((p.seg_b < 0)[:, None], start + p.tip, joints[jnp.maximum(p.seg_b, 0)])
+    d = _segment_distance(p.vertices[:, None, :], start[p.order], end[p.order])
+    d = jnp.maximum(d, p.floor)
+    h = p.share * heat / d ** 2  # (n, k)
+    n = len(p.vertices)
+    rhs = jnp.zeros((n, p.n_joints), h.dtype).at[jnp.arange(n)[:, None], p.owner[p.order]].add(h)
+    iso = p.isolated > 0
+    diagonal = jnp.where(iso, 1.0, p.mass * h.sum(axis=1))
+    B = jnp.where(iso[:, None], p.nearest, p.mass[:, None] * rhs)
+    return diagonal, B
+
+
+def normalise(w):
+    """`skin.heat.normalise` in JAX: clip to [0, 1], drop values ≤ 1e-8, rows to sum 1."""
+    import jax.numpy as jnp
+
+    w = jnp.clip(w, 0.0, 1.0)
+    w = jnp.where(w <= 1e-8, 0.0, w)
+    s = w.sum(axis=1, keepdims=True)
+    return w / jnp.where(s > 0, s, 1.0)
+
+
+def bone_heat(joints, p: HeatPlan, heat=3.0):
+    """(n_vertices, n_joints) bone-heat weights at `joints` (n_joints, 3), differentiable w.r.t. the
+    joints (and `heat`) through the sparse solve's adjoint."""
+    diagonal, B = system(joints, p, heat)
+    return normalise(sparse.solver(p.system)(diagonal, B))
