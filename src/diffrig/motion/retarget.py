@@ -162,6 +162,19 @@ def correspondence(target: Target, motion, user_map=None) -> tuple[np.ndarray, d
     return out, {"source": src, "target": tgt}
 
 
+_REST: dict = {}
+
+
+def _rest_of(motion) -> np.ndarray:
+    """motion.rest_positions(), kept for the last clip asked (several steps need it)."""
+    import weakref
+
+    ref = _REST.get("motion")
+    if ref is None or ref() is not motion:
+        _REST.update(motion=weakref.ref(motion), rest=motion.rest_positions())
+    return _REST["rest"]
+
+
 def _rotation_between(a, b) -> np.ndarray:
     """The minimal rotation taking unit vector a to unit vector b."""
     v = np.cross(a, b)
@@ -188,7 +201,7 @@ def rest_offsets(target: Target, motion, src_of: np.ndarray) -> np.ndarray:
     its branch."""
     from ..skeleton import children_of
 
-    rest_s = motion.rest_positions()
+    rest_s = _rest_of(motion)
     ch = children_of(target.parents)
     Q = np.broadcast_to(np.eye(3), (len(target.names), 3, 3)).copy()
     for j in range(len(target.names)):
@@ -285,7 +298,7 @@ def transfer(target: Target, motion, src_of: np.ndarray, maps: dict, *, in_place
 
 def limb_ratio(target: Target, motion, maps: dict, root: str, end: str) -> float:
     """Target / source length of the chain root → end (sum of its bone lengths at rest)."""
-    rest_s = motion.rest_positions()
+    rest_s = _rest_of(motion)
     src, tgt = maps["source"], maps["target"]
 
     def chain(names, parents, pos, a, b):
