@@ -94,8 +94,8 @@ class Target:
 @dataclass(frozen=True)
 class Retargeted:
     """A clip on the target: local rotations (F, J, 3, 3) relative to the bind pose, the root's
-    position (F, 3) in target coordinates, frame_time; contacts (F, 4) planted source feet (FEET);
-    info: what was mapped, scales, solver statistics."""
+    position (F, 3) in target coordinates, frame_time; contacts (F, 4) the source foot joints
+    (FEET) in contact (`contacts.detect`); info: what was mapped, scales, solver statistics."""
 
     name: str
     names: tuple[str, ...]
