@@ -46,6 +46,14 @@ def test_roles_of_an_artist_rig_by_anatomy_not_names():
     assert [roles[f"leg_joint_{s}_{k}"] for s in "LR" for k in (1, 2, 3)] == ["hip", "knee", "ankle"] * 2
 
 
+def test_roles_of_diffrigs_own_skeleton_are_its_names():
+    from diffrig.skeleton import humanoid
+
+    sk = humanoid()
+    roles = roles_of(sk, sk.positions)
+    assert roles == tuple(n.removeprefix("left_").removeprefix("right_") for n in sk.names)
+
+
 def test_blend_is_heat_without_conventions_and_stays_on_the_simplex():
     rng = np.random.default_rng(0)
     H = rng.uniform(size=(40, 3)) * (rng.uniform(size=(40, 3)) > 0.3)

@@ -2,8 +2,9 @@
 
 A role is a joint of diffrig's template without its side (`hips`, `spine`, `chest`, `neck`, `head`,
 `clavicle`, `shoulder`, `elbow`, `wrist`, `hip`, `knee`, `ankle`, `toe` and the ends `head_end`,
-`hand_end`, `toe_end`), found by `motion.names.map_joints` (by names where a naming convention
-matches, else by the tree's geometry). A joint the map leaves out (a finger, a twist bone, a face
+`hand_end`, `toe_end`): a diffrig skeleton's joint names, and for any other skeleton what
+`motion.names.map_joints` finds (by names where a naming convention matches, else by the tree's
+geometry). A joint the map leaves out (a finger, a twist bone, a face
 bone, a second spine joint) takes the role of its nearest mapped ancestor with a `+` (`wrist+` is a
 finger, `head+` a jaw or an eye); a joint with no mapped ancestor, or every joint of a skeleton the
 map cannot read (no pelvis: a walker without arms), is `other`.
@@ -30,15 +31,21 @@ def joint_roles(names, parents, positions) -> tuple[str, ...]:
     """The role (one of `ROLES`) of every joint of a tree at `positions` (+Y up, facing +Z: the
     mesh's normalised frame)."""
     from ..motion.names import map_joints
+    from ..skeleton import humanoid
 
     parents = np.asarray(parents, np.int64)
     pos = np.asarray(positions, np.float64)
     offsets = pos - np.where(parents[:, None] >= 0, pos[np.maximum(parents, 0)], 0.0)
     direct: dict[int, str] = {}
-    try:
-        jm = map_joints([str(n) for n in names], parents, offsets, positions=pos)
-    except ValueError:  # no pelvis, nothing to map by
+    template = set(humanoid().names)
+    if set(map(str, names)) <= template:  # diffrig's own skeleton: its names are the roles
         jm = None
+        direct = {j: _role_of(str(n)) for j, n in enumerate(names)}
+    else:
+        try:
+            jm = map_joints([str(n) for n in names], parents, offsets, positions=pos)
+        except ValueError:  # no pelvis, nothing to map by
+            jm = None
     if jm is not None:
         index = {str(n): i for i, n in enumerate(names)}
         for t, s in zip(jm.template, jm.source):
