@@ -48,21 +48,21 @@ def _factor(system: System, diagonal):
         return factorise((A + delta * sp.identity(A.shape[0], format="csc")).tocsc())
 
 
-def _forward(system, diagonal, B):
+def _forward(system, diagonal, B, dtype):
     lu = _factor(system, diagonal)
     token = next(_TOKENS)
     _FACTORS[token] = lu
     while len(_FACTORS) > KEEP:
         _FACTORS.popitem(last=False)
     X = lu.solve(np.asarray(B, np.float64))
-    return X.astype(B.dtype), np.int32(token % (2 ** 31 - 1))
+    return X.astype(dtype), np.int32(token % (2 ** 31 - 1))
 
 
-def _adjoint(system, token, diagonal, G):
+def _adjoint(system, token, diagonal, G, dtype):
     lu = _FACTORS.get(int(token))
     if lu is None:
         lu = _factor(system, diagonal)
-    return lu.solve(np.asarray(G, np.float64), trans="T").astype(G.dtype)
+    return lu.solve(np.asarray(G, np.float64), trans="T").astype(dtype)
 
 
 def solver(system: System):
@@ -75,11 +75,11 @@ def solver(system: System):
 
     def call_forward(diagonal, B):
         shapes = (jax.ShapeDtypeStruct(B.shape, B.dtype), jax.ShapeDtypeStruct((), jnp.int32))
-        return jax.pure_callback(lambda d, b: _forward(system, d, b), shapes, diagonal, B,
+        return jax.pure_callback(lambda d, b: _forward(system, d, b, B.dtype), shapes, diagonal, B,
                                  vmap_method="sequential")
 
     def call_adjoint(token, diagonal, G):
-        return jax.pure_callback(lambda t, d, g: _adjoint(system, t, d, g),
+        return jax.pure_callback(lambda t, d, g: _adjoint(system, t, d, g, G.dtype),
                                  jax.ShapeDtypeStruct(G.shape, G.dtype), token, diagonal, G,
                                  vmap_method="sequential")
 

@@ -1,0 +1,51 @@
+"""(a) of the differentiable layer: `diffrig.diff.joints` gives the joints `diffrig.rig` returns, and
+its gradient through the refinement's solve and the calibration agrees with float64 finite
+differences (and the check rejects the gradient without the calibration's derivative)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffrig import refine
+from diffrig.diff import calibration, check, joints
+
+GOAL = 1e-3
+
+
+@pytest.fixture(scope="module")
+def problem(small_mesh_path):
+    return joints.problem(small_mesh_path)
+
+
+def test_layer_gives_the_joints_rig_returns(small_rig, problem):
+    import jax
+
+    params, data = joints.fields(problem)
+    cal = joints.calibration(params, data, problem)
+    assert any(m.scale > 0 for m in cal.moves)  # the calibration moves joints on this mesh
+    x = np.asarray(jax.jit(joints.joints)(params, data, cal))
+    np.testing.assert_allclose(x, small_rig.normalised, atol=2e-6)
+    # and without the calibration they differ: the comparison can fail
+    assert np.abs(np.asarray(joints.refined(params, data)) - small_rig.normalised).max() > 1e-3
+
+
+def test_numpy_and_jax_calibrations_agree(problem):
+    """The same plan applied in numpy (rig) and in JAX (the layer), from the same refined joints."""
+    import jax.numpy as jnp
+
+    params, data = joints.fields(problem)
+    x = np.asarray(joints.refined(params, data), np.float64)
+    cal = calibration.plan(x, problem.skeleton, problem.vertices, problem.faces, problem.disc.grid.depth_at)
+    np.testing.assert_allclose(np.asarray(joints.calibrated(jnp.asarray(x, jnp.float32), cal)),
+                               refine.calibrate(x, problem.skeleton, problem.vertices, problem.faces,
+                                                problem.disc.grid.depth_at), atol=2e-6)
+
+
+def test_gradient_through_solve_and_calibration(problem):
+    good = check.joints_check(problem)
+    print(f"\n(a) g·u {good['grad']}, finite differences {good['fd']}, max relative error {good['error']:.2e}")
+    assert np.abs(good["fd"]).max() > 1e-2  # the joints do depend on the template
+    assert good["error"] < GOAL
+    bad = check.joints_check(problem, wrong=True)  # refine.solve's gradient alone
+    assert bad["error"] > 10 * GOAL
