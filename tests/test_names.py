@@ -246,3 +246,69 @@ def test_spine_rule_for_one_to_four_spine_joints(n_spine):
         others = [(k + 1) / (n_spine + 1) for k in range(n_spine)]
         assert jm["spine"].startswith("Spine")
         assert abs(got - frac) == pytest.approx(min(abs(o - frac) for o in others))
+
+
+# The glTF-converted game clips, mapped as their joint names say (checked by eye against each rig's
+# hierarchy). Quaternius' and RobotExpressive's shins end at the knee: the foot is the IK foot bone
+# beside the body, under the root. Godot's robot is named from the viewer's side: its r-* bones sit on
+# the character's left (+X as it faces +Z: its knee pole targets are in front, its run leans to +Z), so
+# its limbs are checked as pairs.
+KAYKIT = {"hips": "hips", "spine": "spine", "chest": "chest", "head": "head", "left_shoulder": "upperarm.l",
+          "left_elbow": "lowerarm.l", "left_wrist": "wrist.l", "right_shoulder": "upperarm.r",
+          "right_wrist": "wrist.r", "left_hip": "upperleg.l", "left_knee": "lowerleg.l", "left_ankle": "foot.l",
+          "left_toe": "toes.l", "right_hip": "upperleg.r", "right_knee": "lowerleg.r", "right_ankle": "foot.r"}
+
+
+def _quaternius(chest, wrist, spine="Abdomen"):
+    out = {"hips": "Body", "spine": spine, "chest": chest, "neck": "Neck", "head": "Head"}
+    for s in "LR":
+        side = "left" if s == "L" else "right"
+        out.update({f"{side}_clavicle": f"Shoulder.{s}", f"{side}_shoulder": f"UpperArm.{s}",
+                    f"{side}_elbow": f"LowerArm.{s}", f"{side}_wrist": f"{wrist}.{s}",
+                    f"{side}_hip": f"UpperLeg.{s}", f"{side}_knee": f"LowerLeg.{s}", f"{side}_ankle": f"Foot.{s}"})
+    return out
+
+
+GAME_MAPS = {
+    **{n: KAYKIT for n in ("kaykit_walking_a", "kaykit_running_a", "kaykit_jump_full_long", "kaykit_sneaking")},
+    "robotexpressive_walking": {k.replace(".", ""): v.replace(".", "") for k, v in _quaternius("Torso_1", "Palm3").items()},
+    "quaternius_knight_walking": _quaternius("Torso", "Palm"),
+    "quaternius_cyberpunk_run_left": _quaternius("Chest", "Hand", spine="Torso"),
+    "quaternius_mech_george_walk": {**{k: v for k, v in _quaternius("Neck", "PalmR", spine="Chest").items()
+                                       if k != "neck"}, "left_ankle": "FootBack.L", "right_ankle": "FootBack.R"},
+}
+GODOT_PAIRS = {"shoulder": {"r-arm", "l-arm"}, "elbow": {"r-forearm", "l-forearm"}, "hip": {"r-thigh", "l-thigh"},
+               "knee": {"r-leg", "l-leg"}, "ankle": {"r-foot", "l-foot"}}
+
+
+@pytest.mark.parametrize("method", ["auto", "geometry"])
+@pytest.mark.parametrize("name", sorted(GAME_MAPS) + ["godot_robot_run"])
+def test_game_clip_maps_head_spine_arms_and_legs(name, method):
+    """The converted game rigs (game-engine bind poses, IK and pole-target bones under the root, glTF's
+    End Sites of no length) map their trunk and limbs onto the joints their names give."""
+    m = clip(name)
+    jm = map_clip(m, method=method)
+    if name == "godot_robot_run":
+        want = {"hips": "hip", "spine": "waist", "chest": "chest", "neck": "neck", "head": "head"}
+        for part, pair in GODOT_PAIRS.items():
+            assert {jm[f"left_{part}"], jm[f"right_{part}"]} == pair, part
+        # one side throughout: the left arm and the left leg are the same rig side
+        assert jm["left_shoulder"][0] == jm["left_hip"][0] == jm["left_ankle"][0]
+    else:
+        want = GAME_MAPS[name]
+    assert {t: jm[t] for t in want} == want
+    # the head is above the chest and the ankles below the knees, in the reference pose
+    x = m.reference_positions()
+    y = {t: x[m.index(jm[t]), 1] for t in ("hips", "chest", "head", "left_knee", "left_ankle")}
+    assert y["left_ankle"] < y["left_knee"] < y["hips"] < y["chest"] < y["head"]
+
+
+@pytest.mark.parametrize("name", sorted(GAME_MAPS))
+def test_game_clip_geometry_without_names(name):
+    """Joints renamed to meaningless strings: topology and the bind pose alone give the same map."""
+    m = clip(name)
+    fake = [f"j{i}" for i in range(m.n_joints)]
+    geo = map_joints(fake, m.parents, m.offsets, positions=m.reference_positions(), method="geometry")
+    real = dict(zip(fake, m.names))
+    want = map_clip(m, method="geometry")
+    assert {t: real.get(geo[t]) for t in geo.template} == want.as_dict()

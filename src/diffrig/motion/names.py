@@ -12,12 +12,15 @@ Two ways to find the limbs (`method`):
 - names: side markers (`Left`/`Right` prefixes, `_L`/`.R` suffixes, `L `/`R ` words) are split off and
   the rest is looked up in one table per naming convention (`CONVENTIONS`); the table matching most
   joints wins. A `mixamorig:`-style namespace prefix is ignored.
-- geometry (names unknown): the topology and the rest lengths give the parts (`limb_chains`), the
-  pose gives left and right (see `map_by_geometry`).
+- geometry (names unknown, or naming only part of the limbs): the topology, the rest lengths and an
+  upright pose give the parts (`limb_chains`) and left and right (see `map_by_geometry`); helper
+  bones beside the body (IK feet, pole targets) are not limbs, but an IK foot under the root is the
+  foot of a glTF leg whose shin ends at the knee.
 
 The trunk is found the same way for both, from the limbs, so that 1 to 4 source spine joints all map:
 
-- hips: the joint named Hips/Pelvis, else the pelvis of `body_parts` (where legs and spine meet);
+- hips: the joint named Hips/Pelvis if the legs hang from it, else where they meet (the pelvis of
+  `body_parts` for the geometry);
 - chest: the last common ancestor of the two clavicles (of the two shoulders without clavicles), i.e.
   the spine joint the arms hang from (MB `Spine1`, 3dsMax `Chest2`, Mixamo `Spine2`/`Spine3`);
 - spine: of the source joints strictly between hips and chest that are not at their parent's
@@ -27,7 +30,9 @@ The trunk is found the same way for both, from the limbs, so that 1 to 4 source 
   gives Spine; Mixamo's Spine, Spine1, Spine2 and fair's Spine..Spine3 give Spine1;
 - neck: the first joint after the chest on the way to the head that is not at the chest's position
   (CMU's zero-length `Neck`/`lowerneck` are skipped: their bone is the template's chest-to-neck bone);
-- head: the joint named Head, else the last joint of the head chain before its tip;
+- head: the joint named Head (on the head chain, for the geometry), else on the chest child that is
+  not an arm and rises highest, the joint before its tip, or the tip itself when its End Site has no
+  length (glTF rigs);
 - head_end, hand_end, toe_end: the leaf farthest (along the bones) below head, wrist and toe (the
   head top, the middle finger tip or the hand's end joint, the toe tip).
 """
@@ -36,13 +41,13 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..skeleton import humanoid
-from .bvh import BodyParts, body_parts, forward_kinematics_np
+from .bvh import BodyParts, body_parts, detect_up_and_units, forward_kinematics_np
 
 SIDES = ("left", "right")
 CENTRE = ("hips", "spine", "chest", "neck", "head", "head_end")
@@ -60,7 +65,8 @@ CONVENTIONS: dict[str, dict[str, str]] = {
     "cmu-3dsmax": {"collar": "clavicle", "shoulder": "shoulder", "elbow": "elbow", "wrist": "wrist",
                    "hip": "hip", "knee": "knee", "ankle": "ankle", "toe": "toe"},
     "unity": {"shoulder": "clavicle", "upperarm": "shoulder", "lowerarm": "elbow", "hand": "wrist",
-              "upperleg": "hip", "lowerleg": "knee", "foot": "ankle", "toes": "toe"},
+              "upperleg": "hip", "lowerleg": "knee", "foot": "ankle", "toes": "toe",
+              "wrist": "wrist"},  # KayKit: wrist.l then hand.l; the first found wins
     "biovision": {"collar": "clavicle", "uparm": "shoulder", "lowarm": "elbow", "hand": "wrist",
                   "upleg": "hip", "lowleg": "knee", "foot": "ankle", "toe": "toe"},
     "unreal": {"clavicle": "clavicle", "upperarm": "shoulder", "lowerarm": "elbow", "hand": "wrist",
@@ -70,6 +76,9 @@ HIPS_NAMES = ("hips", "pelvis", "hip")
 HEAD_NAMES = ("head",)
 CMU_MB_MARKERS = ("lhipjoint", "rhipjoint", "lowerback")
 MIN_NAMED = 8  # limb parts (of 16) a convention must match to be used
+# ... and each of these on both sides, else the geometry maps the limbs (a rig named in part, as
+# Godot's robot with thigh/leg/foot but arm/forearm, or Quaternius' with Palm for the hand)
+NAMED_LIMBS = ("shoulder", "elbow", "wrist", "hip", "knee", "ankle")
 
 
 @dataclass(frozen=True)
@@ -254,50 +263,143 @@ def _long_bone_end(tree: _Tree, chain: list[int]) -> int:
     return max(k for k, s in enumerate(seg) if s >= 0.5 * top) + 1
 
 
-def limb_chains(tree: _Tree, parts: BodyParts) -> dict:
-    """Per leg and per arm (unsided), the joints of its parts, from topology and rest lengths only.
+def _subtree(tree: _Tree, j: int) -> list[int]:
+    out, stack = [], [j]
+    while stack:
+        k = stack.pop()
+        out.append(k)
+        stack.extend(tree.children[k])
+    return out
+
+
+def _leg(tree: _Tree, sub, positions, floor: float) -> dict | None:
+    """One leg's joints (see `limb_chains`), or None when its chain is shorter than thigh and shin."""
+    full = tree.main_chain(sub[0])
+    chain = tree.distinct(full)
+    if tree.length[chain[0]] <= tree.eps:
+        chain = chain[1:]
+    if full[-1] not in chain and not tree.children[full[-1]] and len(chain) >= 2:
+        chain.append(full[-1])  # a toe's End Site of no length still ends the leg
+    if len(chain) < 2:
+        return None
+    top = positions[chain[0], 1] - floor
+    low = [k for k in range(2, len(chain)) if positions[chain[k], 1] - floor < top / 3
+           and (tree.children[chain[k]] or tree.length[chain[k]] > tree.eps)]
+    if not low:  # the shin ends at the knee (no bone to the foot): the foot is a joint elsewhere
+        real = [j for j in chain if tree.children[j] or tree.length[j] > tree.eps]
+        return {"hip": chain[0], "knee": real[-1] if len(real) >= 2 else None, "ankle": None,
+                "toe": None, "toe_end": None}
+    a = low[0]
+    toe = chain[a + 1] if a + 1 < len(chain) and tree.children[chain[a + 1]] else None
+    last = chain[-1]
+    toe_end = last if a + 1 < len(chain) and (toe is not None or tree.length[last] > tree.eps) else None
+    return {"hip": chain[0], "knee": _middle(tree, chain, 0, a), "ankle": chain[a], "toe": toe,
+            "toe_end": toe_end}
+
+
+def _middle(tree: _Tree, chain, a, b):
+    """The joint of chain[a+1:b] nearest (by arc length) the middle between chain[a] and chain[b]."""
+    inner = chain[a + 1:b]
+    if not inner:
+        return None
+    arc = np.cumsum([tree.length[j] for j in chain[a + 1:b + 1]])
+    return inner[int(np.argmin(np.abs(arc[:-1] - arc[-1] / 2)))]
+
+
+def _detached_feet(tree: _Tree, parts: BodyParts, positions, legs) -> None:
+    """Give each leg whose shin ends at the knee the joint outside the body (an IK foot beside it,
+    under the root) that lies below its knee, nearest it across the floor: in glTF rigs such a foot
+    bone carries the foot. At most one foot per leg, none taken twice."""
+    body = set(_subtree(tree, parts.pelvis))
+    above = set(tree.ancestors(parts.pelvis))
+    cands = [j for j in range(len(tree.parents)) if j not in body and j not in above
+             and (tree.children[j] or tree.length[j] > tree.eps)]
+    taken = set()
+    for leg in legs:
+        knee = leg["knee"]
+        if leg["ankle"] is not None or knee is None:
+            continue
+        thigh = float(np.linalg.norm(positions[knee] - positions[leg["hip"]]))
+        ok = [(float(np.hypot(*(positions[c] - positions[knee])[[0, 2]])), c) for c in cands
+              if c not in taken and positions[c, 1] < positions[knee, 1] - 0.25 * thigh]
+        ok = [(d, c) for d, c in ok if d < thigh]
+        if ok:
+            leg["ankle"] = min(ok)[1]
+            taken.add(leg["ankle"])
+
+
+def limb_chains(tree: _Tree, parts: BodyParts, positions) -> dict:
+    """Per leg and per arm (unsided), the joints of its parts, from topology, rest lengths and an
+    upright pose (+Y up, `positions`).
 
     Leg: the main chain of a pelvis child subtree without joints at their parent's position; hip is
-    its first joint away from the pelvis; ankle the end of the last long bone (at least half the
-    longest: thigh and shin are long, the foot is not); knee the joint nearest the middle (by arc
-    length) between hip and ankle; toe the next joint; toe_end the leaf. Arm: the main chain of a chest
-    child; clavicle its first joint (its bone is the collarbone even when it sits at the chest);
-    wrist the end of the last long bone; with three bones from the first joint to the wrist they are
-    collarbone, upper arm and forearm, with two there is no clavicle; elbow the joint nearest the
-    middle between shoulder and wrist. The arms are the two chest children reaching farthest.
+    its first joint away from the pelvis; ankle the first joint from the third on that is lower than a
+    third of the hip's height above the floor (the pose's lowest joint): halfway between the mocap
+    clips' knees (half of it or more) and ankles (a sixth or less), whatever the foot's length; knee the joint nearest the middle (by arc length)
+    between hip and ankle; toe the next joint; toe_end the leaf. A leg whose chain ends at the knee
+    (a glTF rig whose foot hangs from the root for IK) takes its foot from `_detached_feet`.
+    Arm: the main chain of a chest child; clavicle its first joint (its bone is the collarbone even
+    when it sits at the chest); wrist the end of the last long bone (at least half the longest); with
+    three bones from the first joint to the wrist they are collarbone, upper arm and forearm, with two
+    there is no clavicle; elbow the joint nearest the middle between shoulder and wrist; an arm of two
+    joints is shoulder and elbow. The arms are the two chest children reaching farthest to the sides
+    (across the hips, so a long neck or a head looking down is not taken for an arm).
     """
-    def middle(chain, a, b):
-        inner = chain[a + 1:b]
-        if not inner:
-            return None
-        arc = np.cumsum([tree.length[j] for j in chain[a + 1:b + 1]])
-        return inner[int(np.argmin(np.abs(arc[:-1] - arc[-1] / 2)))]
-
-    legs = []
-    for sub in parts.legs:
-        chain = tree.distinct(tree.main_chain(sub[0]))
-        if tree.length[chain[0]] <= tree.eps:
-            chain = chain[1:]
-        if len(chain) < 3:
-            continue
-        a = _long_bone_end(tree, chain)
-        legs.append({"hip": chain[0], "knee": middle(chain, 0, a), "ankle": chain[a],
-                     "toe": chain[a + 1] if a + 1 < len(chain) - 1 else None,
-                     "toe_end": chain[-1] if a + 1 < len(chain) else None})
+    floor = float(positions[:, 1].min())
+    legs = [leg for sub in parts.legs if (leg := _leg(tree, sub, positions, floor)) is not None]
+    _detached_feet(tree, parts, positions, legs)
     arms = []
     if parts.chest >= 0:
-        kids = sorted((c for c in tree.children[parts.chest] if tree.reach[c] > 0),
-                      key=lambda c: -(tree.length[c] + tree.reach[c]))[:2]
+        kids = [c for c in tree.children[parts.chest] if tree.reach[c] > 0]
+        if len(legs) == 2:
+            side = positions[legs[0]["hip"]] - positions[legs[1]["hip"]]
+            side[1] = 0.0
+        else:
+            side = np.zeros(3)
+        if np.linalg.norm(side) > tree.eps:
+            side = side / np.linalg.norm(side)
+            spread = {c: float(np.abs((positions[_subtree(tree, c)] - positions[parts.chest]) @ side).max())
+                      for c in kids}
+            kids = sorted(kids, key=lambda c: (-spread[c], c))[:2]
+        else:
+            kids = sorted(kids, key=lambda c: -(tree.length[c] + tree.reach[c]))[:2]
         for c in kids:
             chain = tree.distinct(tree.main_chain(c))
+            if len(chain) == 2:
+                arms.append({"clavicle": None, "shoulder": chain[0], "elbow": chain[1], "wrist": None,
+                             "hand_end": None})
             if len(chain) < 3:
                 continue
             w = _long_bone_end(tree, chain)
             first = 1 if w >= 3 else 0
             arms.append({"clavicle": chain[0] if first else None, "shoulder": chain[first],
-                         "elbow": middle(chain, first, w), "wrist": chain[w],
+                         "elbow": _middle(tree, chain, first, w), "wrist": chain[w],
                          "hand_end": tree.farthest_leaf(chain[w])})
-    return {"legs": legs, "arms": arms}
+    head = _head_chain(tree, parts, positions, [a["shoulder"] for a in arms] + [a["clavicle"] for a in arms])
+    return {"legs": legs, "arms": arms, "head": head}
+
+
+def _head_chain(tree: _Tree, parts: BodyParts, positions, arm_joints) -> int | None:
+    """The chest child that leads to the head: of those that are not arms, the one rising highest."""
+    if parts.chest < 0:
+        return None
+    taken = {j for j in arm_joints if j is not None}
+    others = [c for c in tree.children[parts.chest] if tree.children[c] or tree.length[c] > tree.eps]
+    others = [c for c in others if not taken & set(_subtree(tree, c))]
+    if not others:
+        return None
+    return max(others, key=lambda c: (float(positions[_subtree(tree, c), 1].max()), -c))
+
+
+def head_of_chain(tree: _Tree, c: int) -> int:
+    """The head on the chain from chest child c: the joint before the tip when the tip is a leaf (the
+    head top: an End Site with a length), else the tip itself (the last joint with a bone into it,
+    whose End Site has no length, as glTF rigs end their heads)."""
+    chain = tree.main_chain(c)
+    k = max(i for i, j in enumerate(chain) if i == 0 or tree.length[j] > tree.eps)
+    if tree.children[chain[k]] or k == 0:
+        return chain[k]
+    return chain[k - 1]
 
 
 def _left_axis(positions, legs) -> np.ndarray:
@@ -305,7 +407,7 @@ def _left_axis(positions, legs) -> np.ndarray:
     fwd = np.zeros(3)
     for leg in legs:
         tip = leg["toe"] if leg["toe"] is not None else leg["toe_end"]
-        if tip is not None:
+        if tip is not None and leg["ankle"] is not None:
             fwd += positions[tip] - positions[leg["ankle"]]
     fwd[1] = 0.0
     if np.linalg.norm(fwd) < 1e-9:
@@ -322,9 +424,12 @@ def _sided(items, key, centre, positions, left):
     return {"left": items[a], "right": items[b]}
 
 
-def map_by_geometry(tree: _Tree, parts: BodyParts, positions) -> dict:
-    """{template name: source index or None} from topology, rest lengths and a +Y-up pose."""
-    chains = limb_chains(tree, parts)
+def map_by_geometry(tree: _Tree, parts: BodyParts, positions, names=None) -> dict:
+    """{template name: source index or None} from topology, rest lengths and a +Y-up pose.
+
+    names: the source's joint names, if any: a joint named Head on the head chain is the head (a
+    helper bone above it, as Godot's robot has, is not); else `head_of_chain`."""
+    chains = limb_chains(tree, parts, positions)
     left = _left_axis(positions, chains["legs"])
     out: dict[str, int | None] = {}
     for side, leg in _sided(chains["legs"], "hip", parts.pelvis, positions, left).items():
@@ -333,6 +438,11 @@ def map_by_geometry(tree: _Tree, parts: BodyParts, positions) -> dict:
         out.update({f"{side}_{k}": v for k, v in arm.items()})
     out["hips"] = parts.pelvis
     out["chest"] = parts.chest if parts.chest >= 0 else None
+    out["head"] = None
+    if chains["head"] is not None:
+        sub = sorted(_subtree(tree, chains["head"]))
+        named = [j for j in sub if names is not None and split_side(names[j]) == (None, "head")]
+        out["head"] = named[0] if named else head_of_chain(tree, chains["head"])
     return out
 
 
@@ -342,8 +452,10 @@ def _named(names, tree: _Tree, parts: BodyParts | None) -> tuple[str, dict]:
     out: dict[str, int | None] = {f"{s}_{p}": i for (s, p), i in limbs.items()}
     centre = {split_side(n)[1]: i for i, n in reversed(list(enumerate(names))) if split_side(n)[0] is None}
     hips = next((centre[b] for b in HIPS_NAMES if b in centre), None)
-    if hips is None and "left_hip" in out and "right_hip" in out:
-        hips = tree.common_ancestor(out["left_hip"], out["right_hip"])
+    if "left_hip" in out and "right_hip" in out:
+        legs = tree.common_ancestor(out["left_hip"], out["right_hip"])
+        if hips is None or hips not in tree.ancestors(legs):  # Quaternius: the legs hang from Body
+            hips = legs
     if hips is None and parts is not None:
         hips = parts.pelvis
     out["hips"] = hips
@@ -388,7 +500,7 @@ def map_joints(source_names, source_parents, source_offsets, template=None, user
     pose, +Y up (e.g. `Motion.reference_positions()`; default the rest pose from the offsets), used
     by the geometric map to tell left (+X when facing +Z, found from the feet) from right.
     method: "names", "geometry", or "auto" (names when a convention matches at least 8 of the 16
-    limb joints, else geometry). user_map: {template name: source name or None} (or a JSON file of
+    limb joints and all of NAMED_LIMBS on both sides, else geometry). user_map: {template name: source name or None} (or a JSON file of
     it) that overrides the result; a source joint it assigns is taken off any other template joint.
     Unknown names in it raise a one-line ValueError naming the name.
     """
@@ -413,11 +525,12 @@ def map_joints(source_names, source_parents, source_offsets, template=None, user
     convention, found = _named(names, tree, parts)
     n_limbs = sum(found.get(f"{s}_{p}") is not None for s in SIDES
                   for p in ("clavicle", "shoulder", "elbow", "wrist", "hip", "knee", "ankle", "toe"))
-    if method == "geometry" or (method == "auto" and n_limbs < MIN_NAMED):
+    whole = all(found.get(f"{s}_{p}") is not None for s in SIDES for p in NAMED_LIMBS)
+    named_ok = n_limbs >= MIN_NAMED and (whole or parts is None)
+    if method == "geometry" or (method == "auto" and not named_ok):
         if parts is None:
             raise ValueError("map_joints: cannot find a pelvis (a joint with three limbs) in the source")
-        convention, found = "geometry", map_by_geometry(tree, parts, positions)
-        found["head"] = None
+        convention, found = "geometry", map_by_geometry(tree, parts, positions, names)
     chest = _chest_of(tree, found, parts)
     if chest is not None and found.get("hips") is not None:
         found["chest"] = chest
@@ -440,6 +553,15 @@ def map_joints(source_names, source_parents, source_offsets, template=None, user
 
 
 def map_clip(motion, template=None, user_map=None, method: str = "auto") -> JointMap:
-    """`map_joints` for a `Motion`, with its reference pose (an upright pose, +Y up)."""
-    return map_joints(motion.names, motion.parents, motion.offsets, template=template,
-                      user_map=user_map, positions=motion.reference_positions(), method=method)
+    """`map_joints` for a `Motion`, with its reference pose (an upright pose, +Y up). A clip whose
+    OFFSETs are all zero (position channels carry every joint) gives its bones' median lengths."""
+    offsets, positions = motion.offsets, motion.reference_positions()
+    if motion.n_frames:
+        moved = np.median(motion.translations, axis=0)
+        if np.linalg.norm(offsets[1:], axis=1).sum() <= 1e-3 * np.linalg.norm(moved[1:], axis=1).sum():
+            bind = replace(motion, offsets=moved, reference_frame=-1)  # the pose with no rotations
+            offsets = moved
+            if detect_up_and_units(bind, up="y", units=1.0).reference_frame < 0:  # it stands
+                positions = bind.rest_positions()
+    return map_joints(motion.names, motion.parents, offsets, template=template,
+                      user_map=user_map, positions=positions, method=method)
