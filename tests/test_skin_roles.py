@@ -20,7 +20,8 @@ from diffrig.skin.roles import ROLES
 
 # validation characters (sources the shipped conventions never saw) and their folders
 HELD_OUT = {"kaykit_mannequin_medium": ("kaykit", "meshes/cartoon/kaykit_mannequin_medium"),
-            "q_platformer_character": ("quaternius", "meshes/cartoon/q_platformer_character")}
+            "q_men_spacesuit": ("quaternius", "meshes/helmet_armour/q_men_spacesuit"),
+            "godot_gdquest_mannequiny": ("godot", "meshes/adult_tpose/godot_gdquest_mannequiny")}
 
 
 def _artist(folder: str, name: str | None = None):
