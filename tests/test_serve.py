@@ -202,9 +202,11 @@ def test_upload_clip_is_retargeted_and_plays(app, page, inputs):
     assert v.hook("current") == "human_male", "needs the model rigged by the previous test"
     t0 = time.monotonic()
     v.page.set_input_files("#clip-input", str(inputs["clip"]))
-    # (the box may still show the end of the rig job for a moment)
-    v.wait("!document.getElementById('jobs').hidden && "
-           "document.getElementById('jobs').innerText.includes('retargeting cmu_jumping_jacks.bvh: ')")
+    # the box shows the job while it runs (the box may still show the end of the rig job for a
+    # moment); a retarget can end before a poll sees it, then the clip is there already
+    v.wait("(!document.getElementById('jobs').hidden && "
+           "document.getElementById('jobs').innerText.includes('retargeting cmu_jumping_jacks.bvh: '))"
+           " || v.clipNames.includes('cmu_jumping_jacks')")
     v.wait("v.clipNames.includes('cmu_jumping_jacks')", timeout=150)
     print(f"retargeted through the page in {time.monotonic() - t0:.1f} s")
     job = v.hook("app")["jobs"][-1]
