@@ -111,16 +111,26 @@ def _segment_distance(p, a, b):
     import jax.numpy as jnp
 
     ab = b - a
-    t = jnp.clip(((p - a) * ab).sum(-1) / jnp.maximum((ab * ab).sum(-1), 1e-30), 0.0, 1.0)
+    ll = (ab * ab).sum(-1)
+    long = ll > 1e-20  # a zero-length segment (a leaf without extension) is its point; both where
+    # branches stay finite, so do their derivatives
+    t = jnp.where(long, jnp.clip(((p - a) * ab).sum(-1) / jnp.where(long, ll, 1.0), 0.0, 1.0), 0.0)
     return jnp.sqrt(((p - a - t[..., None] * ab) ** 2).sum(-1) + 1e-30)
 
 
-def system(joints, p: HeatPlan, heat=3.0):
-    """(diagonal (n,), right-hand sides B (n, n_joints)) of the heat system at `joints`."""
+def system(joints, p: HeatPlan, heat=3.0, bone_scale=1.0):
+    """(diagonal (n,), right-hand sides B (n, n_joints)) of the heat system at `joints`. heat: c, a
+    scalar or one per joint (the heat its bones give); bone_scale: each segment scaled about its
+    midpoint (1: joint to joint)."""
     import jax.numpy as jnp
 
     start = joints[p.seg_a]
     end = jnp.where((p.seg_b < 0)[:, None], start + p.tip, joints[jnp.maximum(p.seg_b, 0)])
+    mid, half = 0.5 * (start + end), 0.5 * bone_scale * (end - start)
+    start, end = mid - half, mid + half
+    heat = jnp.asarray(heat)
+    if heat.ndim:
+        heat = heat[p.owner[p.order]]
     d = _segment_distance(p.vertices[:, None, :], start[p.order], end[p.order])
     d = jnp.maximum(d, p.floor)
     h = p.share * heat / d ** 2  # (n, k)
@@ -142,8 +152,8 @@ def normalise(w):
     return w / jnp.where(s > 0, s, 1.0)
 
 
-def bone_heat(joints, p: HeatPlan, heat=3.0):
+def bone_heat(joints, p: HeatPlan, heat=3.0, bone_scale=1.0):
     """(n_vertices, n_joints) bone-heat weights at `joints` (n_joints, 3), differentiable w.r.t. the
-    joints (and `heat`) through the sparse solve's adjoint."""
-    diagonal, B = system(joints, p, heat)
+    joints, `heat` and `bone_scale` (`system`'s) through the sparse solve's adjoint."""
+    diagonal, B = system(joints, p, heat, bone_scale)
     return normalise(sparse.solver(p.system)(diagonal, B))

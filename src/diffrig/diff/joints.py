@@ -60,13 +60,15 @@ _register()
 
 class Problem(NamedTuple):
     """What the fields are made of: the discretization, the embedded skeleton (the template the
-    embedding used), its discrete joints and the welded mesh (normalised frame)."""
+    embedding used), its discrete joints and the welded mesh (normalised frame; `mesh` maps it
+    back to the file's coordinates)."""
 
     disc: object
     skeleton: object
     initial: np.ndarray
     vertices: np.ndarray
     faces: np.ndarray
+    mesh: object = None
 
 
 def problem(mesh, template=None) -> Problem:
@@ -82,7 +84,7 @@ def problem(mesh, template=None) -> Problem:
     e = embed.embed(d, template, m.vertices)
     m, d, e = pipeline._settle_orientation(m, d, e, template, 128)
     d, e, posed = pipeline._second_tries(m, d, e, template)
-    return Problem(d, posed, np.asarray(e.positions, np.float64), m.vertices, m.faces)
+    return Problem(d, posed, np.asarray(e.positions, np.float64), m.vertices, m.faces, m)
 
 
 def fields(p: Problem, dtype=np.float32):
