@@ -44,7 +44,7 @@ def joint_roles(names, parents, positions) -> tuple[str, ...]:
     else:
         try:
             jm = map_joints([str(n) for n in names], parents, offsets, positions=pos)
-        except ValueError:  # no pelvis, nothing to map by
+        except Exception:  # no pelvis or a tree the map cannot read: no roles, never a failed skin
             jm = None
     if jm is not None:
         index = {str(n): i for i, n in enumerate(names)}
