@@ -640,8 +640,8 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
     moves), in numpy: the same arithmetic as the differentiable layer's (`diffrig.diff.joints`)."""
     from .diff import calibration
 
-    cal = calibration.plan(positions, sk, vertices, faces, depth_at, sections, heights, level, midline, chords)
-    return calibration.apply(np.asarray(positions, np.float64), cal)
+    return calibration.planned(positions, sk, vertices, faces, depth_at, sections, heights, level, midline,
+                               chords)[1]
 
 
 def solve_arrays(params, data, y0, max_steps: int = 100) -> tuple:

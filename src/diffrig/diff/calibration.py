@@ -107,9 +107,9 @@ def _put(x, j: int, value, xp):
     return x.at[j].set(value)
 
 
-def step_of(move: Move, x0, x, height: float, mid_x, xp=np):
+def step_of(move: Move, x0, x, height: float, mid_x, xp=np, sec=None):
     """The full step (3,) of `move` from the refined joints x0 (level, limb, height moves) or the
-    joints calibrated so far x (midline moves)."""
+    joints calibrated so far x (midline moves). sec: the move's `section` if already computed."""
     j = move.joint
     mirror = xp.asarray([move.sx, 1.0, 1.0])
     if move.kind == "level":
@@ -117,7 +117,7 @@ def step_of(move: Move, x0, x, height: float, mid_x, xp=np):
         return c - x0[j]
     if move.kind == "limb":
         chord = x0[move.b] - x0[move.a]
-        c, r = section(move.ends, x0[j], chord, xp)
+        c, r = section(move.ends, x0[j], chord, xp) if sec is None else sec
         return c - x0[j] + mirror * (limb_frame(chord, move.sx, xp).T @ (xp.asarray(move.offset) * r))
     if move.kind == "height":
         return mirror * xp.asarray(move.offset) * height
@@ -175,7 +175,9 @@ def enclosing_edges(vertices, faces, point, normal):
     _, ends = np.unique(a * np.int64(len(v)) + b, return_inverse=True)
     ends = ends.reshape(-1, 2)
     k = int(ends.max()) + 1
-    graph = sp.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(k, k))
+    by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
+    graph = sp.csr_matrix((np.ones(len(ends)), ends[by_first, 1], indptr), shape=(k, k))
     _, label = connected_components(graph, directed=False)
     label = label[ends[:, 0]]
     u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -215,19 +217,36 @@ def plan(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_OFFS
     their horizontal section; last, the other central joints go onto the midline through the
     centred hips, the spine onto the chord from the hips to the chest, unless that would take them
     out of the mesh. Templates without such names are unchanged."""
+    return planned(positions, sk, vertices, faces, depth_at, sections, heights, level, midline, chords)[0]
+
+
+def planned(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_OFFSETS,
+            heights: dict = HEIGHT_OFFSETS, level: tuple = LEVEL_CENTRED, midline: tuple = MIDLINE,
+            chords: dict = ON_CHORD) -> tuple:
+    """(`plan`'s Calibration, the calibrated joints): the joints as `apply` computes them (the same
+    steps in the same order, found while planning)."""
     from ..mesh import surface_queries
 
     x0 = np.asarray(positions, np.float64)
     height = float(np.ptp(np.asarray(vertices)[:, 1]))
     names = set(sk.names)
     moves: list[Move] = []
+    x = x0
+
+    def take(m: Move, p, step, base):
+        nonlocal x
+        m = _scaled(m, p, step, depth_at)
+        moves.append(m)
+        if m.scale != 0.0:
+            x = _put(x, m.joint, base[m.joint] + m.scale * step, np)
+
     for key in level:
         if key in names:
             j = sk.index(key)
             ends = enclosing_edges(vertices, faces, x0[j], UP)
             if ends is not None:
                 m = Move("level", j, 1.0, ends=ends)
-                moves.append(_scaled(m, x0[j], step_of(m, x0, x0, height, None), depth_at))
+                take(m, x0[j], step_of(m, x0, x0, height, None), x0)
     sides = (("left_", 1.0), ("right_", -1.0))
     mid = float(x0[sk.index("hips"), 0]) if "hips" in names else 0.0
     for key, ((a, b), off) in sections.items():
@@ -247,18 +266,17 @@ def plan(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_OFFS
             (_, cl, rl), (_, cr, rr) = found
             if np.linalg.norm(cl - cr) < 0.5 * min(rl, rr):
                 continue  # one loop around both (legs in a skirt, knees together): no limb section
-        for m, _, _ in found:
-            moves.append(_scaled(m, x0[m.joint], step_of(m, x0, x0, height, None), depth_at))
+        for m, c, r in found:
+            take(m, x0[m.joint], step_of(m, x0, x0, height, None, sec=(c, r)), x0)
     for side, sx in sides:
         for key, off in heights.items():
             if side + key in names:
                 m = Move("height", sk.index(side + key), 1.0, sx=sx, offset=tuple(off))
-                moves.append(_scaled(m, x0[m.joint], step_of(m, x0, x0, height, None), depth_at))
+                take(m, x0[m.joint], step_of(m, x0, x0, height, None), x0)
     hips = -1
     if "hips" in names:
         inside = lambda q: bool(surface_queries(vertices, faces).inside(q[None])[0])
         hips = sk.index("hips")
-        x = apply(x0, Calibration(tuple(moves), height, hips))
         mid_x = x[hips, 0]
         for key in midline:
             if key not in names:
@@ -267,12 +285,15 @@ def plan(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_OFFS
             a, b = (sk.index(n) for n in chords[key]) if key in chords and set(chords[key]) <= names else (-1, -1)
             m = Move("midline", j, 1.0, a, b)
             step = step_of(m, x0, x, height, mid_x)
-            m = _scaled(m, x[j], step, depth_at)
-            if m.scale and not (inside(x[j] + m.scale * step) or not inside(x[j])):
+            scaled = _scaled(m, x[j], step, depth_at)
+            if scaled.scale and not (inside(x[j] + scaled.scale * step) or not inside(x[j])):
                 m = Move("midline", j, 0.0, a, b)  # never out of the mesh (a head at a thin neck's back)
+            else:
+                m = scaled
             moves.append(m)
-            x = apply(x0, Calibration(tuple(moves), height, hips))
-    return Calibration(tuple(moves), height, hips)
+            if m.scale != 0.0:
+                x = _put(x, j, x[j] + m.scale * step, np)
+    return Calibration(tuple(moves), height, hips), x
 
 
 def _scaled(move: Move, p, step, depth_at) -> Move:
