@@ -49,3 +49,27 @@ def test_gradient_through_solve_and_calibration(problem):
     assert good["error"] < GOAL
     bad = check.joints_check(problem, wrong=True)  # refine.solve's gradient alone
     assert bad["error"] > 10 * GOAL
+
+
+def test_plan_applied_is_what_refine_calibrate_returns(problem):
+    """`refine.calibrate` (rig's numpy path, positions found while planning) equals `apply` of the
+    plan, and moves joints (the comparison is not of unmoved positions)."""
+    import jax.numpy as jnp
+
+    params, data = joints.fields(problem)
+    x = np.asarray(joints.refined(params, data), np.float64)
+    args = (problem.skeleton, problem.vertices, problem.faces, problem.disc.grid.depth_at)
+    cal, planned = calibration.planned(x, *args)
+    np.testing.assert_array_equal(calibration.apply(x, cal), planned)
+    np.testing.assert_array_equal(refine.calibrate(x, *args), planned)
+    assert np.abs(planned - x).max() > 1e-3
+    # the section's smooth centroid is mesh.enclosing_section's
+    from diffrig.mesh import enclosing_section
+
+    for m in cal.moves:
+        if m.kind == "limb":
+            normal = x[m.b] - x[m.a]
+            c, r = calibration.section(m.ends, x[m.joint], normal)
+            sec = enclosing_section(problem.vertices, problem.faces, x[m.joint], normal)
+            np.testing.assert_allclose(c, sec.centroid, atol=1e-9)
+            assert abs(r - sec.radius) < 1e-9
