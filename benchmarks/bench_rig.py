@@ -60,7 +60,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import corpus  # noqa: E402
 import rig_accuracy  # noqa: E402
 import rig_report  # noqa: E402
-from rig_report import replace_between_markers  # noqa: E402,F401  (bench_skin, bench_motion: publish)
+from rig_report import replace_in_documents  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -388,19 +388,15 @@ def machine_info() -> dict:
 # ------------------------------------------------------------------------------------------ reports
 
 def publish(results: dict, md: str, out: Path, stem: str, title: str, tag: str, readme: bool) -> None:
-    """OUT/<stem>.json and OUT/<stem>.md; with `readme`, md also replaces README's <!-- bench:TAG --> section."""
+    """OUT/<stem>.json and OUT/<stem>.md; with `readme`, md also replaces the <!-- bench:TAG --> section
+    of README.md or docs/*.md."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(results, indent=1))
     (out / f"{stem}.md").write_text(f"# {title}\n\n{md}\n")
     print(md)
-    if readme:
-        path = REPO / "README.md"
-        text, ok = replace_between_markers(path.read_text(), tag, md)
-        if ok:
-            path.write_text(text)
-        else:
-            print(f"--readme: no <!-- bench:{tag} --> markers in README.md", file=sys.stderr)
+    if readme and not replace_in_documents(tag, md):
+        print(f"--readme: no <!-- bench:{tag} --> markers in README.md or docs/", file=sys.stderr)
 
 
 

@@ -321,23 +321,33 @@ def replace_between_markers(text: str, tag: str, content: str) -> tuple[str, boo
     return pat.sub(lambda m: m.group(1) + "\n" + content.strip() + "\n" + m.group(3), text, count=1), True
 
 
-def update_readme(sections: dict, summary: str = "", readme: Path = REPO / "README.md") -> bool:
-    """Replace the README's timings, accuracy and characters sections between their markers (each only
-    where its markers exist); False if none was found."""
-    if not readme.exists():
-        print(f"--readme: {readme} does not exist, nothing replaced")
-        return False
-    text = readme.read_text()
+def marked_documents() -> list[Path]:
+    """The documents whose `<!-- bench:TAG -->` sections the benchmarks keep: README.md and docs/*.md."""
+    return [p for p in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))] if p.exists()]
+
+
+def replace_in_documents(tag: str, content: str) -> list[Path]:
+    """Replace the `tag` section in every marked document that has it; the documents changed."""
+    changed = []
+    for doc in marked_documents():
+        text, ok = replace_between_markers(doc.read_text(), tag, content)
+        if ok:
+            doc.write_text(text)
+            changed.append(doc)
+    return changed
+
+
+def update_readme(sections: dict, summary: str = "") -> bool:
+    """Replace the timings, accuracy and characters sections between their markers, in README.md or
+    docs/*.md (each only where its markers exist); False if none was found."""
     done = []
     for tag, content in (("timings", (summary + "\n\n" if summary else "") + sections["timings"]),
                          ("accuracy", sections["accuracy"]),
                          ("characters", sections["summary"] + "\n\n" + sections["characters"])):
-        text, ok = replace_between_markers(text, tag, content)
-        if ok:
+        if replace_in_documents(tag, content):
             done.append(tag)
     if not done:
-        print(f"--readme: no <!-- bench:timings / accuracy / characters --> markers in {readme}, nothing replaced")
+        print("--readme: no <!-- bench:timings / accuracy / characters --> markers in README.md or docs/")
         return False
-    readme.write_text(text)
-    print(f"--readme: replaced {', '.join(done)} in {readme}")
+    print(f"--readme: replaced {', '.join(done)}")
     return True
