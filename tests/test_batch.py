@@ -364,7 +364,7 @@ def test_fix_orientation_rigs_a_lying_mesh_and_is_part_of_resume(cluster, tmp_pa
 
 def _prev(job: Job, out, **kw) -> Record:
     fields = dict(input=job.input, name=job.name, hash=job.hash, version=batch.__version__,
-                  method="heat", status="ok", output=job.name)
+                  method=Settings().method, status="ok", output=job.name)
     fields.update(kw)
     return Record(**fields)
 

@@ -190,7 +190,7 @@ def test_wheel_carries_the_viewer_and_exact_pins(wheel):
             "node_modules/three/build/three.core.js", "node_modules/three/examples/jsm/loaders/GLTFLoader.js",
             "node_modules/lil-gui/dist/lil-gui.esm.js", "node_modules/three/LICENSE"} <= viewer
     assert not any(n.startswith("diffrig/viewer/node_modules/gltf-validator") for n in names)  # a test tool
-    assert {"diffrig/cli.py", "diffrig/server.py", "diffrig/data/default.obj"} <= names
+    assert {"diffrig/cli.py", "diffrig/server/__init__.py", "diffrig/data/default.obj"} <= names
     assert not any(n.startswith(("tests/", "viewer/")) or "__pycache__" in n for n in names)
     requires = [ln.split(":", 1)[1].strip() for ln in meta.splitlines() if ln.startswith("Requires-Dist:")]
     runtime = [r for r in requires if "extra ==" not in r]

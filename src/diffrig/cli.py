@@ -105,7 +105,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--out", metavar="OUTDIR", required=True, help="output folder")
     b.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="use a running Dask scheduler, e.g. tcp://host:8786")
-    b.add_argument("--method", choices=("heat", "fitted", "nearest"), default="heat", help="skin weights")
+    b.add_argument("--method", choices=("nearest", "heat", "learned", "fitted", "auto"), default="auto",
+                   help="skin weights, as for rig (default: auto)")
     _fix_orientation_argument(b)
     b.add_argument("--force", action="store_true", help="redo meshes that are already done")
     b.add_argument("--timeout", type=float, metavar="SECONDS",

@@ -47,7 +47,7 @@ class Settings:
     limit); cache_dir: the JAX compilation cache (None: the worker's default); hooks: test-only faults
     as (action, name) pairs."""
 
-    method: str = "heat"
+    method: str = "auto"
     timeout_s: float | None = DEFAULT_TIMEOUT_S
     memory_limit: int | None = None
     cache_dir: str | None = None

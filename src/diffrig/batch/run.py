@@ -123,7 +123,7 @@ def _check_clips(clips) -> tuple[tuple, tuple]:
 
 
 def run_batch(input_path, outdir, *, workers: int | None = None, scheduler: str | None = None,
-              client=None, method: str = "heat", force: bool = False,
+              client=None, method: str = "auto", force: bool = False,
               timeout_s: float | None = DEFAULT_TIMEOUT_S, memory_limit=None,
               progress: bool | None = None, on_record=None, report: bool = True,
               clips=(), fix_orientation: bool | None = None) -> BatchResult:
