@@ -177,3 +177,66 @@ def test_points_along_paths_interpolate_arc_length(small_problem):
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
         ref = np.stack([np.interp(fractions * cum[-1], cum, poly[:, k]) for k in range(3)], axis=1)
         np.testing.assert_allclose(pts, ref, atol=1e-12)
+
+
+def _armless_template():
+    """The default template without arms: trunk, head and legs."""
+    import diffrig
+
+    sk = diffrig.humanoid()
+    keep = [i for i, n in enumerate(sk.names)
+            if not any(k in n for k in ("clavicle", "shoulder", "elbow", "wrist", "hand"))]
+    return diffrig.Skeleton.from_dict({
+        "joints": [{"name": sk.names[i], "parent": None if sk.parents[i] < 0 else sk.names[sk.parents[i]],
+                    "position": sk.positions[i].tolist()} for i in keep],
+        "fat": ["hips", "chest", "head_end"]})
+
+
+def _cheapest_by_enumeration(prob):
+    """The cheapest complete placement, by trying every candidate of every joint in turn (the same
+    terms A* adds, without its bound)."""
+    K, best = len(prob.red.joints), [np.inf, None]
+
+    def visit(placed, cost):
+        m = len(placed)
+        if m == K:
+            if cost < best[0]:
+                best[:] = [cost, placed]
+            return
+        pt = prob.pair_terms(m, placed[prob.red.parents[m]])
+        total = pt["total"] + prob.state_terms(m, placed, pt)
+        for s, c in zip(prob.cands[m].tolist(), total.tolist()):
+            if np.isfinite(c):
+                visit(placed + (s,), cost + c)
+
+    for s in prob.cands[0].tolist():
+        visit((s,), 0.0)
+    return best
+
+
+def test_astar_finds_the_cheapest_embedding(monkeypatch):
+    """On a coarse discretization of a real body (25 spheres) with an armless template (hips, head
+    and toes to place), A* returns
+    the least penalty that exhaustive enumeration finds; with an inadmissible bound (the cheapest
+    candidate's terms plus noise) it returns a dearer one, so the check can fail."""
+    from diffrig import discretize as disc_mod
+    from diffrig import embed as embed_mod
+    from diffrig.mesh import load_mesh
+
+    m = load_mesh(shared_file(SMALL_MESH))
+    d = disc_mod.discretize(m.vertices, m.faces, resolution=64, max_spheres=25)
+    sk = _armless_template()
+    prob = embed_mod._Problem(d, sk, reduce(sk))
+    assert sum(len(c) > 10 for c in prob.cands) >= 2  # a real choice for several joints
+    cost, placed = _cheapest_by_enumeration(prob)
+    assert placed is not None
+    found = embed_mod.astar(d, sk, threshold=1e9, max_expansions=10**7, problem=prob)
+    assert found is not None and found[1] == pytest.approx(cost, rel=1e-9, abs=1e-12)
+
+    cheapest = embed_mod._Problem.lower_bound
+    noise = np.random.default_rng(0).random(len(d.centers)) * 0.05
+    monkeypatch.setattr(embed_mod._Problem, "lower_bound",
+                        lambda self, k, sp: cheapest(self, k, sp) + noise[sp])
+    wrong = embed_mod.astar(d, sk, threshold=1e9, max_expansions=10**7,
+                            problem=embed_mod._Problem(d, sk, reduce(sk)))
+    assert wrong is None or wrong[1] > cost + 1e-9
