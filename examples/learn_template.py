@@ -1,13 +1,15 @@
 """Learn the template's proportions and the refinement energy's weights by gradient descent through
 the joints `diffrig.rig` returns (`diffrig.diff.joints`: the refinement's implicit adjoint and the
-calibration), on the TUNING characters with landmark ground truth (MakeHuman's rule rigs and
-CesiumMan's rig, benchmarks/corpus.py's split); reported on the VALIDATION characters with artists'
+calibration), on TUNING characters (MakeHuman's rule rigs: landmarks; CesiumMan's and two
+Mesh2Motion rigs: landmarks where named and CD-J2J; benchmarks/corpus.py's split); reported on the VALIDATION characters with artists'
 rigs (CD-J2J, % of the largest extent) and on the tuning characters (landmark error, % of height).
 
-    python examples/learn_template.py [--steps N]
+    python examples/learn_template.py [--steps N] [--template]
 
-The loss is the mean landmark distance in % of the height; the parameters are the template's rest
-positions and the logarithms of the seven term weights, moved by Adam. The calibration's plan (the
+The loss is the mean landmark distance in % of the height plus, for artists' rigs, CD-J2J in % of
+the largest extent, averaged over the characters; the parameters are the logarithms of the seven
+term weights and, with --template, the template's rest positions (gradients symmetrised
+left-right), moved by Adam. The calibration's plan (the
 mesh edges its sections cross) is found again at every step, at the current refined joints.
 """
 
@@ -23,7 +25,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-TUNING = ("mh_base", "mh_male_young", "mh_female_young", "mh_female_child", "CesiumMan")
+TUNING = ("mh_base", "mh_male_young", "mh_female_young", "mh_female_child", "CesiumMan", "m2m_quaternius_male",
+          "m2m_kenney_zombie")
 VALIDATION = ("godot_gdquest_mannequiny", "kaykit_mannequin_medium", "q_men_beach", "q_women_punk")
 WEIGHTS = ("w_medial", "w_proportion", "w_symmetry", "w_direction", "w_anchor", "w_centre", "w_mirror")
 
@@ -52,6 +55,9 @@ class Character:
         _, self.gt_weighted = acc.weighted_joints(sk_gt, skin)
         v_in = m.to_input(self.p.vertices)
         self.extent = float(np.ptp(v_in, axis=0).max())
+        self.artist = not char.rule_rig
+        self.gt_n = m.from_input(np.asarray(self.gt_weighted, np.float64))  # normalised frame
+        self.extent_n = float(np.ptp(self.p.vertices, axis=0).max())
 
     def plan(self, params):
         from diffrig.diff import joints as J
@@ -59,14 +65,21 @@ class Character:
         return J.calibration(params, self.data, self.p)
 
     def loss(self, params, cal):
-        """Mean landmark distance, % of the height."""
+        """Mean landmark distance (% of the height) where the rig names landmarks, plus CD-J2J (% of
+        the largest extent) where it is an artist's."""
         import jax.numpy as jnp
 
         from diffrig.diff import joints as J
 
-        idx, gt = self.landmarks
         x = J.joints(params, self.data, cal)
-        return jnp.mean(jnp.sqrt(((x[idx] - gt) ** 2).sum(-1) + 1e-12)) / self.height * 100.0
+        out = 0.0
+        if self.landmarks is not None:
+            idx, gt = self.landmarks
+            out = out + jnp.mean(jnp.sqrt(((x[idx] - gt) ** 2).sum(-1) + 1e-12)) / self.height * 100.0
+        if self.artist:
+            d = jnp.sqrt(((x[:, None, :] - self.gt_n[None]) ** 2).sum(-1) + 1e-12)
+            out = out + 0.5 * (d.min(axis=1).mean() + d.min(axis=0).mean()) / self.extent_n * 100.0
+        return out
 
     def measure(self, params) -> dict:
         import rig_accuracy as acc
@@ -97,8 +110,12 @@ def report(label, chars, theta) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--lr", type=float, default=0.0005, help="Adam step on template positions (heights)")
+    ap.add_argument("--weights-lr", type=float, default=0.1, help="Adam step on the log-weights")
+    ap.add_argument("--template", action="store_true",
+                    help="learn the template's rest positions too (fits the tuning characters better, "
+                         "the validation ones worse)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     from diffrig import diff
@@ -123,20 +140,24 @@ def main(argv=None) -> int:
     print(f"set up {len(tuning)} tuning and {len(validation)} validation characters in "
           f"{time.perf_counter() - t0:.0f} s")
 
+    mirror = tuning[0].p.skeleton.mirror_of()
+    flip = jnp.asarray([-1.0, 1.0, 1.0])
+
     def total(theta, cals):
         return sum(c.loss(with_theta(c.params, theta), cal) for c, cal in zip(tuning, cals)) / len(tuning)
 
     grad_fn = jax.value_and_grad(total)
-    lrs = (args.lr, 10 * args.lr)  # log-weights move 10× faster than positions
+    lrs = (args.lr if args.template else 0.0, args.weights_lr)
     m = jax.tree_util.tree_map(jnp.zeros_like, theta)
     v = jax.tree_util.tree_map(jnp.zeros_like, theta)
     start = None
     for step in range(args.steps + 1):
         cals = [c.plan(with_theta(c.params, theta)) for c in tuning]
         value, g = grad_fn(theta, cals)
+        g = (0.5 * (g[0] + g[0][mirror] * flip), g[1])  # the template stays left-right symmetric
         if step == 0:
             start = (theta, float(value))
-        print(f"step {step:2d}: tuning landmark loss {float(value):.3f} % of height "
+        print(f"step {step:2d}: tuning loss (landmark + CD-J2J) {float(value):.3f} % of height "
               f"({time.perf_counter() - t0:.0f} s)")
         if step == args.steps:
             break
