@@ -77,9 +77,22 @@ def test_rig_contract(small_rig, small_mesh_path):
     assert np.isfinite(emb["penalty"])
 
 
-def test_write_rig_json(small_rig, tmp_path):
-    path = diffrig.write_rig_json(small_rig, tmp_path / "out")
-    assert json.loads(open(path).read()) == json.loads(json.dumps(small_rig.to_json()))
+def test_write_rig_json_reads_back_as_the_rig(small_rig, tmp_path):
+    """rig.json as a reader sees it: every parent named before its child, the rig's joints in input
+    coordinates, and `load_skeleton` (what `diffrig skin --skeleton` reads) gives the skeleton back."""
+    from diffrig.pipeline import load_skeleton
+
+    r = small_rig
+    path = diffrig.write_rig_json(r, tmp_path / "out")
+    joints = json.loads(open(path).read())["joints"]
+    names = [j["name"] for j in joints]
+    assert names == list(r.skeleton.names)
+    for k, j in enumerate(joints):
+        assert (j["parent"] is None) == (k == 0) and (k == 0 or j["parent"] in names[:k])
+    np.testing.assert_allclose([j["position"] for j in joints], r.positions, atol=1e-6)
+    back = load_skeleton(path)
+    assert back.names == r.skeleton.names and tuple(back.parents) == tuple(r.skeleton.parents)
+    np.testing.assert_allclose(back.positions, r.positions, atol=1e-6)
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["rig.json"]
 
 
