@@ -81,23 +81,34 @@ def test_joints_inside_and_leaves_on_surface(problem):
             assert abs(depth[j]) < 2 * h, n
 
 
-def test_pair_terms_batched_over_parents_match_one_parent_at_a_time(small_problem):
-    """`pair_block` over several parent spheres gives, row by row, what one parent at a time gives,
-    for every reduced joint; and the leaf-extremity term matches a plain loop over candidates."""
-    from diffrig.embed import WEIGHTS, _Problem, _unit
+def test_pair_terms_follow_pinocchios_definitions(small_problem):
+    """The short-bones and orientation terms of every reduced joint, for a few parent spheres and all
+    their candidates, against their definitions in ../shared/PINOCCHIO.md written out here one pair
+    at a time; and the leaf-extremity term against a plain loop over candidates."""
+    from diffrig.embed import REJECT, WEIGHTS, _Problem, _unit
 
     p = small_problem
     prob = _Problem(p.disc, p.skeleton, reduce(p.skeleton))
-    c, r = p.disc.centers, p.disc.radii
+    c, r, dist = p.disc.centers, p.disc.radii, p.disc.dist
     sps = np.array([0, 3, 7, len(c) // 2, len(c) - 1])
-    leaves, flagged = 0, 0
+    leaves, flagged, rejected = 0, 0, 0
     for k in range(1, len(prob.red.joints)):
         block = prob.pair_block(k, sps)
+        chain = list(prob.red.chains[k])
+        t_len = np.linalg.norm(np.diff(prob.tpl[chain], axis=0), axis=1).sum()
+        t_dir = _unit(prob.tpl[chain[-1]] - prob.tpl[chain[0]])
         for i, sp in enumerate(sps):
-            one = prob.pair_block(k, np.array([sp]))
-            np.testing.assert_array_equal(block["total"][i], one["total"][0])
-            for name, term in block["terms"].items():
-                np.testing.assert_array_equal(term[i], one["terms"][name][0], err_msg=name)
+            for ci, s in enumerate(prob.cands[k]):
+                if not np.isfinite(dist[sp, s]):
+                    continue
+                ratio = t_len / (dist[sp, s] + 0.7 * (r[sp] + r[s]))
+                short = REJECT if ratio > 2 else np.clip((2 * (ratio - 0.5)) ** 3, 0, 27)
+                e = c[s] - c[sp]
+                dot = float(_unit(e) @ t_dir) if np.linalg.norm(e) > 1e-12 else 1.0
+                orient = REJECT if dot < 0 else 0.5 * max(0.0, (4 * (1 - dot)) ** 2 - 0.1)
+                assert block["terms"]["short_bones"][i, ci] == pytest.approx(WEIGHTS["short_bones"] * short)
+                assert block["terms"]["orientation"][i, ci] == pytest.approx(WEIGHTS["orientation"] * orient)
+                rejected += int(not np.isfinite(block["total"][i, ci]))
         if p.skeleton.children[prob.red.joints[k]]:
             continue
         leaves += 1
@@ -115,7 +126,7 @@ def test_pair_terms_batched_over_parents_match_one_parent_at_a_time(small_proble
             np.testing.assert_allclose(block["terms"]["leaf_extremity"][i], WEIGHTS["leaf_extremity"] * ref)
             flagged += int((ref > 0).sum())
     assert leaves >= 4  # hands, feet (and the head) are leaves of the reduced skeleton
-    assert flagged > 0  # the comparison saw the term switched on
+    assert flagged > 0 and rejected > 0  # the comparisons saw the terms switched on
 
 
 def test_joint_blocks_in_chunks_match_one_parent_at_a_time(small_problem, monkeypatch):
