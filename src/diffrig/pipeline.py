@@ -83,10 +83,9 @@ def _timed(timings: dict, stage: str, progress=None):
 
 
 def _one_blas_thread(fn):
-    """Run fn with BLAS (numpy's and scipy's OpenBLAS) limited to one thread, restored afterwards.
-    The stages' BLAS calls are small (SuperLU's blocks, point-to-bone products), and OpenBLAS's
-    worker threads, which spin while they wait, took the second core from libigl's and XLA's:
-    measured 8-12 % faster rigs on this 2-core machine, with the same results."""
+    """Run fn with BLAS (numpy's and scipy's OpenBLAS) limited to one thread, restored afterwards:
+    the stages' BLAS calls are small, and OpenBLAS's spinning workers would take the cores that
+    libigl and XLA use."""
 
     @functools.wraps(fn)
     def limited(*args, **kwargs):
