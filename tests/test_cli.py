@@ -154,7 +154,7 @@ def test_rig_writes_rig_json(cli_run, small_mesh_path):
         assert t[stage] >= 0
     assert t["total"] == pytest.approx(sum(t[s] for s in ("load", "discretize", "embed", "refine", "skin")),
                                        abs=3e-3)
-    assert rig["diagnostics"]["skin"]["method"] == "heat"
+    assert rig["diagnostics"]["skin"]["method"] == "learned"  # 'auto': diffrig.skin.DEFAULT
     assert rig["diagnostics"]["mesh"]["n_vertices"] == len(v)
 
 
@@ -233,7 +233,7 @@ def test_skin_a_given_rig(tmp_path, cli_env):
     p = run_cli(["skin", mesh, "--skeleton", rig, "-o", out, "--json"], cli_env, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads(p.stdout)
-    assert summary["skin"] == "heat" and summary["joints"] == 19
+    assert summary["skin"] == "learned" and summary["joints"] == 19
     sk, _ = read_rignet(rig)
     W, _, _ = _check_outputs(out, len(input_vertices(mesh)), sk.names, sk.positions)
     assert json.loads((out / "rig.json").read_text())["diagnostics"]["skin"]["leaf_extensions"]
@@ -243,9 +243,9 @@ def test_skin_a_given_rig(tmp_path, cli_env):
     assert set(np.unique(Wn)) <= {0.0, 1.0} and not set(np.unique(W)) <= {0.0, 1.0}
 
 
-def test_skin_default_fits_with_the_prior_that_names_the_skeleton(tmp_path, cli_env):
-    """CesiumMan's rig (above) gets bone heat by default; a MakeHuman CMU rig gets the fit that starts
-    from the shipped mh_base prior, the best measured against its artist's weights."""
+def test_skin_default_uses_the_prior_that_names_the_skeleton(tmp_path, cli_env):
+    """CesiumMan's rig (above) gets the conventions learned by joint role by default; a MakeHuman CMU
+    rig gets the shipped mh_base prior, which names every one of its joints."""
     from conftest import shared_file
 
     mh = "meshes/makehuman/mh_female_young/mh_female_young"
@@ -253,9 +253,9 @@ def test_skin_default_fits_with_the_prior_that_names_the_skeleton(tmp_path, cli_
     p = run_cli(["skin", shared_file(mh + ".obj"), "--skeleton", shared_file(mh + "_cmu_mb_rig.txt"), "-o", out,
                  "--json"], cli_env, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
-    assert json.loads(p.stdout)["skin"] == "fitted"
+    assert json.loads(p.stdout)["skin"] == "learned"
     diag = json.loads((out / "rig.json").read_text())["diagnostics"]["skin"]
-    assert diag["method"] == "fitted" and diag["fit"]["prior"]["name"] == "mh_base"
+    assert diag["method"] == "learned" and diag["conventions"]["name"] == "mh_base"
 
 
 @pytest.mark.parametrize("kind", ["missing", "garbage", "json"])

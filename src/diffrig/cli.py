@@ -188,7 +188,7 @@ def cmd_rig(args) -> int:
 
 def _rig_with(args, solver) -> int:
     from .mesh import MeshError
-    from .pipeline import RigError, load_skeleton, rig, write_outputs
+    from .pipeline import RigError, load_skeleton, rig
 
     template = None
     if args.template:
@@ -213,8 +213,7 @@ def _rig_with(args, solver) -> int:
         return _fail(str(exc))
     if solver is not None:
         solver.close()  # before writing: the child's memory is not needed any more
-    _report(result, write_outputs(result, args.out), args.json)
-    return 0
+    return _write(result, args)
 
 
 def _prior_argument(args, names):
@@ -244,7 +243,7 @@ def cmd_skin(args) -> int:
         return _fail(f"{args.skeleton}: no such file")
     _enable_compilation_cache()
     from .mesh import MeshError
-    from .pipeline import load_skeleton, skin_rig, write_outputs
+    from .pipeline import load_skeleton, skin_rig
 
     try:
         skeleton = load_skeleton(args.skeleton)
@@ -259,7 +258,20 @@ def cmd_skin(args) -> int:
                               prior=prior, progress=update)
     except MeshError as exc:
         return _fail(str(exc))
-    _report(result, write_outputs(result, args.out), args.json)
+    return _write(result, args)
+
+
+def _write(result, args) -> int:
+    """Write the outputs (atomically) and report them; what cannot be written is a one-line error."""
+    from .pipeline import write_outputs
+
+    try:
+        written = write_outputs(result, args.out)
+    except OSError as exc:
+        return _fail(f"{args.out}: cannot write the outputs ({exc.strerror or exc})")
+    except ValueError as exc:
+        return _fail(f"{args.out}: cannot write the outputs ({exc})")
+    _report(result, written, args.json)
     return 0
 
 

@@ -18,7 +18,8 @@ import numpy as np
 from .humanoid_check import arm_score, toe_height
 from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
-from .mesh import HEAD_DOUBT, Mesh, MeshError, load_mesh, orientation_rotation, settle_head, turned
+from .mesh import Mesh, MeshError, load_mesh
+from .orientation import HEAD_DOUBT, orientation_rotation, settle_head, turned
 from .skeleton import LANDMARKS, Skeleton, humanoid
 from .tilt import level
 
@@ -109,7 +110,7 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     away or leans to one side (`tilt.level`) into +Y up, facing +Z where the tests are sure; True
     also where they are not; False never rotates; refine: run the JAX refinement after the A* search;
     skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods);
-    skin_prior: for 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
+    skin_prior: for 'learned' and 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
     None, a name, a path or a SkinPrior);
     progress: optional callable receiving each stage's name as it starts;
     solver: where the refinement's solve runs (`refine.refine`'s `solver`; the CLI passes a
@@ -273,7 +274,7 @@ def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orient
     """Skin a GIVEN skeleton (positions in the mesh file's coordinates) without embedding one.
 
     mesh: a path or a `Mesh`; skeleton: e.g. from `load_skeleton` (a RigNet rig, a diffrig rig.json);
-    prior: for method 'fitted', as `skin.skin`'s.
+    prior: for methods 'learned' and 'fitted', as `skin.skin`'s.
     """
     timings: dict = {}
     with _timed(timings, "load", progress):
