@@ -35,6 +35,10 @@ BACKGROUND = np.array([0x1E, 0x21, 0x27])  # the scene's clear colour (viewer.js
 EXIT_USER_ERROR = 2
 
 
+DOUBT = ("'left_toe_end' and its mirror are not separate limbs; and a doubt long enough that "
+         "a table cell would cut it short")
+
+
 def _missing(message: str):
     if _in_ci():
         pytest.fail(f"CI=true and {message}", pytrace=False)
@@ -65,7 +69,8 @@ def model_files(cesium, tmp_path_factory):
     g.nodes[g.scenes[0].nodes[0]].matrix = m.ravel().tolist()
     g.animations[0].name = "walk_big"
     g.scenes[0].extras = {"diffrig": {"timings_s": {"load": 0.123, "embed": 0.5, "total": 1.5},
-                                      "diagnostics": {"mesh": {"repairs": ["welded 3 vertices"]}}}}
+                                      "diagnostics": {"mesh": {"repairs": ["welded 3 vertices"]},
+                                                      "doubts": [DOUBT]}}}
     big = folder / "CesiumBig.glb"
     g.save(str(big))
     garbage = folder / "garbage.glb"
@@ -390,6 +395,7 @@ def test_two_models_and_file_picker(open_viewer, model_files):
     timings = v.page.locator("#info-timings").inner_text()
     assert "load" in timings and "0.123 s" in timings and "none" not in timings
     assert "welded 3 vertices" in v.page.locator("#info-diagnostics").inner_text()
+    assert v.page.locator("#info-doubts li").all_inner_texts() == [DOUBT]  # in full, not cut short
     v.shot("big")
 
     # A third through the file picker: it is added and shown.

@@ -50,8 +50,16 @@ export function renderInfo(box, viewer) {
     el('strong', {}, m.name),
     ` — ${m.vertexCount} vertices, ${m.bones.length} joints, ${m.clips.length} clip${m.clips.length === 1 ? '' : 's'}`));
   const extras = m.extras && typeof m.extras === 'object' ? m.extras : null;
+  const diag = extras && extras.diagnostics && typeof extras.diagnostics === 'object' ? extras.diagnostics : null;
+  // what the rig doubts, in full and first: a rig is judged by eye, with these in mind
+  const doubts = diag && Array.isArray(diag.doubts) ? diag.doubts.map(String) : [];
+  if (doubts.length) {
+    box.append(el('div', { id: 'info-doubts' }, el('h3', {}, 'doubts'),
+      el('ul', {}, ...doubts.map((text) => el('li', {}, text)))));
+  }
+  const rest = diag ? Object.fromEntries(Object.entries(diag).filter(([k]) => k !== 'doubts')) : null;
   const timings = el('div', { id: 'info-timings' }, ...section('rig timings', extras && extras.timings_s, { seconds: true }));
-  const diagnostics = el('div', { id: 'info-diagnostics' }, ...section('diagnostics', extras && extras.diagnostics));
+  const diagnostics = el('div', { id: 'info-diagnostics' }, ...section('diagnostics', rest));
   box.append(timings, diagnostics);
 }
 
