@@ -12,10 +12,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from diffrig.motion import bvh
-from diffrig.motion.bvh import (BVHError, Motion, euler_to_matrix, matrix_to_euler, matrix_to_quaternion,
-                                parse_bvh, quaternion_to_matrix, read_bvh, resample, select_frames, slerp,
-                                write_bvh)
+from diffrig.motion import bvh, up_axis
+from diffrig.motion.bvh import BVHError, Motion, parse_bvh, read_bvh, resample, select_frames, write_bvh
+from diffrig.motion.rotations import (euler_to_matrix, matrix_to_euler, matrix_to_quaternion, quaternion_to_matrix,
+                                      slerp)
 
 from conftest import shared_file
 
@@ -234,8 +234,8 @@ def test_z_up_clip_is_rotated_and_overrides_apply():
 def test_rokoko_rest_pose_is_folded_so_a_frame_is_used():
     m = clip("rokoko_jesse_dance")
     parts = bvh.body_parts(m.parents)
-    cos_rest, _ = bvh._uprightness(m.rest_positions(), parts)
-    cos_ref, _ = bvh._uprightness(m.reference_positions(), parts)
+    cos_rest, _ = up_axis._uprightness(m.rest_positions(), parts)
+    cos_ref, _ = up_axis._uprightness(m.reference_positions(), parts)
     assert m.reference_frame >= 0
     assert cos_rest > -0.7 > cos_ref
 

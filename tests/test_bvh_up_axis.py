@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from diffrig.motion import bvh
-from diffrig.motion.bvh import Motion, detect_up_and_units, read_bvh, resample, to_project_frame
+from diffrig.motion.bvh import Motion, read_bvh, resample
 from diffrig.motion.names import map_clip
+from diffrig.motion.up_axis import detect_up_and_units, to_project_frame
 
 from conftest import shared_data_dir, shared_file
 

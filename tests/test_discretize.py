@@ -321,7 +321,7 @@ def test_inside_mask_is_the_winding_number_at_every_grid_point(relative):
     labels every grid point as the winding number evaluated there does, on a low-poly body and on
     CesiumMan (split at its UV seams: open where the seams are)."""
     from diffrig.discretize import grid_points, inside_mask
-    from diffrig.mesh import surface_queries
+    from diffrig.geometry import surface_queries
 
     m = diffrig.load_mesh(shared_file(relative))
     v, f = np.asarray(m.vertices), np.asarray(m.faces)

@@ -11,7 +11,8 @@ import trimesh
 
 import diffrig
 from diffrig import MeshError, load_mesh
-from diffrig.mesh import NORMALISED_EXTENT, detect_orientation, edge_topology, mesh_from_arrays
+from diffrig.mesh import NORMALISED_EXTENT, edge_topology, mesh_from_arrays
+from diffrig.orientation import detect_orientation
 
 from conftest import SMALL_MESH, input_vertices, shared_file
 
@@ -456,7 +457,7 @@ def _tube(radius: float, centre, sections: int = 48) -> tuple[np.ndarray, np.nda
 
 
 def test_plane_section_of_a_tube():
-    from diffrig.mesh import plane_sections
+    from diffrig.geometry import plane_sections
 
     v, f = _tube(0.3, [1.0, 2.0, 3.0])
     point = np.array([1.1, 2.1, 2.95])  # inside, off the axis
@@ -475,7 +476,7 @@ def test_plane_section_of_a_tube():
 def test_enclosing_section_picks_the_loop_around_the_point():
     """Two tubes cut by one plane (two legs): the loop returned is the one around the point, and a
     plane tilted against the tube gives an ellipse whose centroid is still on the axis."""
-    from diffrig.mesh import enclosing_section
+    from diffrig.geometry import enclosing_section
 
     v1, f1 = _tube(0.2, [0.0, 0.0, 0.0])
     v2, f2 = _tube(0.1, [0.5, 0.0, 0.0])
@@ -495,7 +496,7 @@ def test_inside_is_the_accurate_winding_number(relative):
     import scipy.ndimage as ndi
 
     from diffrig.discretize import grid_points, surface_voxels
-    from diffrig.mesh import surface_queries
+    from diffrig.geometry import surface_queries
 
     m = load_mesh(shared_file(relative), repair=False)
     v, f = m.vertices, m.faces
@@ -540,7 +541,7 @@ def test_sorted_rows_is_numpys_sort_along_rows():
 def test_surface_queries_known_by_identity_for_a_meshs_read_only_arrays(small_mesh_path):
     """A Mesh's arrays are read-only and find their search trees by identity; writable arrays by
     their contents, so an edited copy gets trees of its own."""
-    from diffrig.mesh import clear_surface_queries, surface_queries
+    from diffrig.geometry import clear_surface_queries, surface_queries
 
     m = load_mesh(small_mesh_path)
     assert not m.vertices.flags.writeable and not m.faces.flags.writeable

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_file
 
 from diffrig.motion import ik, read_bvh, select_frames
-from diffrig.motion.bvh import forward_kinematics_np
+from diffrig.motion.rotations import forward_kinematics_np
 from diffrig.motion.retarget import Target, correspondence, transfer
 
 

@@ -122,7 +122,8 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     with an inside point (its nearest inside point is the cell's diagonal), so trilinear reads of
     the first grid are exact wherever a cell has an inside corner; in the other cells every corner
     reads ≤ 0 in both grids."""
-    from .mesh import edge_topology, surface_queries
+    from .geometry import surface_queries
+    from .mesh import edge_topology
 
     lo, hi = vertices.min(0), vertices.max(0)
     h = float((hi - lo).max()) / resolution
@@ -198,7 +199,7 @@ def outer_faces(v: np.ndarray, f: np.ndarray, h: float) -> np.ndarray:
     faces with the inside on both sides; distances measured to them would cut the solid into
     pieces that the sphere graph cannot join. Each face is tested at its centroid, a third of the
     grid spacing along its normal on either side (generalised winding number > 1/2)."""
-    from .mesh import surface_queries
+    from .geometry import surface_queries
 
     tri = v[f]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -255,7 +256,7 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     points.)"""
     import scipy.ndimage as ndi
 
-    from .mesh import surface_queries
+    from .geometry import surface_queries
 
     winding = lambda flat: surface_queries(v, f).inside(grid_points(flat, origin, h, shape))
     near = surface_voxels(v, f, origin, h, shape)

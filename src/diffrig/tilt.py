@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import Mesh, turned
+from .mesh import Mesh
+from .orientation import turned
 
 ROLL_MIN = 2.0  # degrees: a smaller roll is left alone (tuning humanoids, untilted: ≤ 0.8°)
 ROLL_GAIN = 0.7  # levelled only if the tilted plane's asymmetry is below this × the upright one's

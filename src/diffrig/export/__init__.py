@@ -5,9 +5,11 @@
     >>> validate("rig.glb")["errors"]                # Khronos glTF validator (needs node + viewer/node_modules)
     0
 
-See `diffrig.export.gltf` for the conventions (node hierarchy, bind pose, quaternion order).
+See `diffrig.export.gltf` (the writer) for the conventions (node hierarchy, bind pose, quaternion order);
+`diffrig.export.gltf_read` reads a file back, adds clips and validates.
 """
 
-from .gltf import Animation, add_animations, read_glb, validate, write_glb
+from .gltf import Animation, write_glb
+from .gltf_read import add_animations, read_glb, validate
 
 __all__ = ["Animation", "write_glb", "read_glb", "add_animations", "validate"]

@@ -5,17 +5,17 @@
     >>> jm = motion.map_clip(clip)                # template joint -> clip joint
     >>> x, g = motion.forward_kinematics(clip.parents, clip.translations, clip.rotations)
 
-`bvh` and `names` are numpy only; the JAX part (`fk`) is imported on first use of one of its names,
-so reading a clip does not start JAX.
+`bvh`, `rotations`, `up_axis` and `names` are numpy only; the JAX part (`fk`) is imported on first use
+of one of its names, so reading a clip does not start JAX.
 """
 
 import importlib
 
-from .bvh import (UNIT_SCALES, BodyParts, BVHError, Detection, Motion, body_parts, detect_up_and_units,
-                  euler_to_matrix, forward_kinematics_np, matrix_to_euler, matrix_to_quaternion,
-                  parse_bvh, quaternion_to_matrix, read_bvh, resample, select_frames, slerp,
-                  to_project_frame, write_bvh)
+from .bvh import BVHError, Motion, parse_bvh, read_bvh, resample, select_frames, write_bvh
 from .names import CONVENTIONS, MAIN, JointMap, map_clip, map_joints, split_side
+from .rotations import (euler_to_matrix, forward_kinematics_np, matrix_to_euler, matrix_to_quaternion,
+                        quaternion_to_matrix, slerp)
+from .up_axis import UNIT_SCALES, BodyParts, Detection, body_parts, detect_up_and_units, to_project_frame
 
 _FK = ("forward_kinematics", "bone_lengths", "quaternion_multiply", "axis_angle_to_matrix")
 

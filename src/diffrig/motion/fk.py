@@ -6,8 +6,8 @@ rest offset, or the animated translation of a joint with position channels). Qua
 (x, y, z, w), as glTF stores them. Euler angles are in radians and compose in the order written:
 "ZYX" means Rz @ Ry @ Rx (the BVH channel order).
 
-The numpy references used by the tests and by the BVH reader live in `bvh.py` (which must not import
-JAX) and are re-exported here with a `_np` suffix.
+The numpy references used by the tests and by the BVH reader live in `rotations.py` (which must not
+import JAX) and are re-exported here with a `_np` suffix.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .bvh import euler_to_matrix as euler_to_matrix_np
-from .bvh import forward_kinematics_np
-from .bvh import matrix_to_quaternion as matrix_to_quaternion_np
-from .bvh import quaternion_to_matrix as quaternion_to_matrix_np
+from .rotations import euler_to_matrix as euler_to_matrix_np
+from .rotations import forward_kinematics_np
+from .rotations import matrix_to_quaternion as matrix_to_quaternion_np
+from .rotations import quaternion_to_matrix as quaternion_to_matrix_np
 
 __all__ = ["axis_angle_to_matrix", "bone_lengths", "euler_to_matrix", "euler_to_matrix_np",
            "forward_kinematics", "forward_kinematics_np", "levels", "matrix_to_quaternion",

@@ -47,7 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from ..skeleton import humanoid
-from .bvh import BodyParts, body_parts, detect_up_and_units, forward_kinematics_np
+from .rotations import forward_kinematics_np
+from .up_axis import BodyParts, body_parts, detect_up_and_units
 
 SIDES = ("left", "right")
 CENTRE = ("hips", "spine", "chest", "neck", "head", "head_end")

@@ -108,7 +108,7 @@ class Retargeted:
 
     def positions(self, target: Target) -> np.ndarray:
         """(F, J, 3) global joint positions (numpy forward kinematics)."""
-        from .bvh import forward_kinematics_np
+        from .rotations import forward_kinematics_np
 
         return forward_kinematics_np(self.parents, target.offsets, self.rotations, self.root)[0]
 
@@ -117,7 +117,7 @@ class Retargeted:
         target's `Target.upright`; the tracks are then expressed in the character file's frame
         (each rotation conjugated, the root path rotated back)."""
         from ..export import Animation
-        from .bvh import matrix_to_quaternion
+        from .rotations import matrix_to_quaternion
 
         rot, root = self.rotations, self.root
         if upright is not None and not np.allclose(upright, np.eye(3)):
@@ -360,7 +360,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
     the floor. Returns refined (L, root, info)."""
     from . import contacts as C
     from . import ik
-    from .bvh import forward_kinematics_np as fk
+    from .rotations import forward_kinematics_np as fk
 
     tgt, src = maps["target"], maps["source"]
     have = lambda n: n in tgt and src[n] is not None
