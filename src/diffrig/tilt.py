@@ -1,6 +1,6 @@
 """Small tilts: a character leaning to one side, levelled by its mirror plane.
 
-The axis-aligned orientation test (`mesh.detect_orientation`) settles which axis is up; a scan or
+The axis-aligned orientation test (`orientation.detect_orientation`) settles which axis is up; a scan or
 a posed export often also leans a few degrees to its side (a roll about the forward axis). Then the
 left/right split of the embedding (`embed`) and the sagittal terms of the refinement use a tilted
 plane, and the rig fails. The roll is read from the body's mirror symmetry: the plane through the
