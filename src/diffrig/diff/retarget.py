@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
+
 SIDES = ("left_", "right_")
 # `motion.ik.leg_residuals`' weights (goal, floor, increment size): the polish there starts from the
 # analytic two-bone pose, this solve from the transferred one, so its increments are held far less
@@ -208,22 +210,6 @@ def retarget(joints, clip: Clip, **solve):
         for i, j in enumerate(js[:4]):
             rot = rot.at[:, j].set(rot[:, j] @ R[s, :, i])
     return rot, root
-
-
-def rotvec_matrix(w):
-    """Rodrigues for rotation vectors (..., 3), smooth at 0 (`motion.ik.leg_positions`' rotations)."""
-    import jax.numpy as jnp
-
-    th2 = jnp.sum(w * w, -1)[..., None, None]
-    small = th2 < 1e-8
-    safe = jnp.where(small, 1.0, th2)  # the branch not taken stays finite, and so do its derivatives
-    th = jnp.sqrt(safe)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
-    z = jnp.zeros_like(w[..., 0])
-    K = jnp.stack([jnp.stack([z, -w[..., 2], w[..., 1]], -1), jnp.stack([w[..., 2], z, -w[..., 0]], -1),
-                   jnp.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
 
 
 def positions(joints, rotations, root, clip: Clip):

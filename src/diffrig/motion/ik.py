@@ -145,8 +145,8 @@ def two_bone(x, G, goal, bend, aim=None, tip_floor=None):
 
 
 # ------------------------------------------------------------------------------------ JAX polish
-def _rotvec_matrix(w):
-    """Rodrigues for rotation vectors (..., 3), smooth at 0."""
+def rotvec_matrix(w):
+    """Rodrigues for rotation vectors (..., 3) in JAX, smooth at 0 (finite derivatives there)."""
     import jax.numpy as jnp
 
     th2 = jnp.sum(w * w, -1)[..., None, None]
@@ -168,7 +168,7 @@ def leg_positions(y, args):
     knee→ankle, ankle→toe, d (4, 3) each next joint's offset in its predecessor's frame, P (3,)."""
     import jax.numpy as jnp
 
-    R = _rotvec_matrix(y)
+    R = rotvec_matrix(y)
     G = args["G0"] @ R[0]
     x = [args["P"]]
     for i in range(4):
