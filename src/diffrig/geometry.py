@@ -101,29 +101,29 @@ class Section:
     winding: float
 
 
-def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> list[Section]:
-    """The loops in which the plane through `point` with `normal` cuts the mesh.
+def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
+    """Where the plane through `point` with `normal` cuts the mesh, segment by segment: (the crossed
+    edges (m, 2, 2) as vertex pairs, the segments (m, 2, 3), each segment's loop label (m,), a basis
+    (3, 2) of the plane), or None where the plane misses the mesh.
 
     Each crossed triangle gives one segment, oriented by the triangle's normal (so that the loops of a
     closed, outward-facing surface all turn the same way); segments sharing a crossed edge belong to
-    the same loop. The winding number about `point` is the sum of the segments' signed angles / 2π:
-    ±1 for a loop around the point, 0 for one beside it."""
+    the same loop."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    point = np.asarray(point, np.float64)
     n = np.asarray(normal, np.float64)
     n = n / np.linalg.norm(n)
-    s = (v - point) @ n
+    s = (v - np.asarray(point, np.float64)) @ n
     side = s > 0
     sf = side[f]
     crossed = (sf[:, 0] != sf[:, 1]) | (sf[:, 0] != sf[:, 2])  # corners on both sides (9× faster
     # than any & ~all along the rows)
     fc = f[crossed]
     if not len(fc):
-        return []
+        return None
     edges = np.sort(np.stack([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]], 1), axis=-1)
     cuts = side[edges[..., 0]] != side[edges[..., 1]]  # exactly two per crossed triangle
     edges = edges[cuts].reshape(-1, 2, 2)
@@ -133,17 +133,32 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
     fn = np.cross(v[fc[:, 1]] - v[fc[:, 0]], v[fc[:, 2]] - v[fc[:, 0]])
     backwards = np.einsum("ij,ij->i", seg[:, 1] - seg[:, 0], np.cross(n, fn)) < 0
     seg[backwards] = seg[backwards][:, ::-1]
-    _, ends = np.unique(edges[..., 0] * np.int64(len(v)) + edges[..., 1], return_inverse=True)
+    _, ends = np.unique(a * np.int64(len(v)) + b, return_inverse=True)
     ends = ends.reshape(-1, 2)  # each segment's two crossed edges, numbered
     k = int(ends.max()) + 1
     by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
     indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
     graph = sp.csr_matrix((np.ones(len(ends)), ends[by_first, 1], indptr), shape=(k, k))
     _, label = connected_components(graph, directed=False)
-    label = label[ends[:, 0]]
     u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u0 /= np.linalg.norm(u0)
-    basis = np.stack([u0, np.cross(n, u0)], 1)
+    return edges, seg, label[ends[:, 0]], np.stack([u0, np.cross(n, u0)], 1)
+
+
+def winding(seg: np.ndarray, point, basis: np.ndarray) -> float:
+    """A loop's winding number about `point`: its segments' signed angles in the plane / 2π."""
+    q0, q1 = (seg[:, 0] - point) @ basis, (seg[:, 1] - point) @ basis
+    return float(np.arctan2(q0[:, 0] * q1[:, 1] - q0[:, 1] * q1[:, 0], (q0 * q1).sum(1)).sum() / (2 * np.pi))
+
+
+def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> list[Section]:
+    """The loops in which the plane through `point` with `normal` cuts the mesh (`plane_cut`), with
+    their winding numbers about `point`: ±1 for a loop around the point, 0 for one beside it."""
+    point = np.asarray(point, np.float64)
+    cut = plane_cut(vertices, faces, point, normal)
+    if cut is None:
+        return []
+    _, seg, label, basis = cut
     out = []
     for loop in np.unique(label):
         p = seg[label == loop]
@@ -152,10 +167,8 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
             continue
         mid = 0.5 * (p[:, 0] + p[:, 1])
         c = (mid * length[:, None]).sum(0) / length.sum()
-        q0, q1 = (p[:, 0] - point) @ basis, (p[:, 1] - point) @ basis
-        turn = np.arctan2(q0[:, 0] * q1[:, 1] - q0[:, 1] * q1[:, 0], (q0 * q1).sum(1)).sum()
         r = float((np.linalg.norm(mid - c, axis=1) * length).sum() / length.sum())
-        out.append(Section(c, r, float(length.sum()), float(turn / (2 * np.pi))))
+        out.append(Section(c, r, float(length.sum()), winding(p, point, basis)))
     return out
 
 

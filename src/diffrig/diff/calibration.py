@@ -148,52 +148,23 @@ def apply(x0, cal: Calibration, xp=np):
 # ------------------------------------------------------------------------------ the discrete part
 def enclosing_edges(vertices, faces, point, normal):
     """The crossed edges' corners (m, 2, 2, 3) of the shortest loop of the plane section through
-    `point` that winds around it (`mesh.enclosing_section`'s loop), or None."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    `point` that winds around it (`geometry.enclosing_section`'s loop), or None."""
+    from ..geometry import plane_cut, winding
 
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
     point = np.asarray(point, np.float64)
-    n = np.asarray(normal, np.float64)
-    n = n / np.linalg.norm(n)
-    s = (v - point) @ n
-    side = s > 0
-    sf = side[f]
-    fc = f[(sf[:, 0] != sf[:, 1]) | (sf[:, 0] != sf[:, 2])]
-    if not len(fc):
+    cut = plane_cut(vertices, faces, point, normal)
+    if cut is None:
         return None
-    edges = np.sort(np.stack([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]], 1), axis=-1)
-    edges = edges[side[edges[..., 0]] != side[edges[..., 1]]].reshape(-1, 2, 2)
-    a, b = edges[..., 0], edges[..., 1]
-    t = s[a] / (s[a] - s[b])
-    seg = v[a] + t[..., None] * (v[b] - v[a])
-    # each segment oriented by its triangle's normal, so that a loop's signed angles add up
-    fn = np.cross(v[fc[:, 1]] - v[fc[:, 0]], v[fc[:, 2]] - v[fc[:, 0]])
-    backwards = np.einsum("ij,ij->i", seg[:, 1] - seg[:, 0], np.cross(n, fn)) < 0
-    seg[backwards] = seg[backwards][:, ::-1]
-    _, ends = np.unique(a * np.int64(len(v)) + b, return_inverse=True)
-    ends = ends.reshape(-1, 2)
-    k = int(ends.max()) + 1
-    by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
-    graph = sp.csr_matrix((np.ones(len(ends)), ends[by_first, 1], indptr), shape=(k, k))
-    _, label = connected_components(graph, directed=False)
-    label = label[ends[:, 0]]
-    u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u0 /= np.linalg.norm(u0)
-    basis = np.stack([u0, np.cross(n, u0)], 1)
+    edges, seg, label, basis = cut
     best, best_len = None, np.inf
     for loop in np.unique(label):
         p = seg[label == loop]
         length = np.linalg.norm(p[:, 1] - p[:, 0], axis=1).sum()
         if length <= 0.0 or length >= best_len:
             continue
-        q0, q1 = (p[:, 0] - point) @ basis, (p[:, 1] - point) @ basis
-        turn = np.arctan2(q0[:, 0] * q1[:, 1] - q0[:, 1] * q1[:, 0], (q0 * q1).sum(1)).sum()
-        if abs(turn / (2 * np.pi)) > 0.5:
+        if abs(winding(p, point, basis)) > 0.5:
             best, best_len = edges[label == loop], length
-    return None if best is None else v[best]
+    return None if best is None else np.asarray(vertices, np.float64)[best]
 
 
 def _inside_scale(p, step, depth_at) -> float:
