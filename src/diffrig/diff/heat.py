@@ -66,8 +66,8 @@ def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *,
     """The discrete part of bone heat at `joints` (n_joints, 3; the mesh's frame), as
     `skin.heat.bone_heat` decides it (nearest and tied candidates, visibility, components that no
     bone sees heated by their nearest bones, isolated vertices)."""
-    from ..skin.bones import point_segment_distance, skin_bones
-    from ..skin.heat import SHARE, heat_operators, nearest_bone_weights, visibility
+    from ..skin.bones import skin_bones
+    from ..skin.heat import heat_operators, nearest_bone_weights, visible_bones
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -82,22 +82,7 @@ def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *,
         seg_b[s] = hit[0]
     tip = np.where((seg_b < 0)[:, None], bones.end - pos[seg_a], 0.0)
     extent = float(np.ptp(v, axis=0).max())
-    dist, t = point_segment_distance(v, bones.start, bones.end)
-    dist = np.maximum(dist, 1e-5 * extent)
-    k = min(candidates, len(bones))
-    order = np.argsort(dist, axis=1)[:, :k]
-    d_k = np.take_along_axis(dist, order, 1)
-    tied = d_k <= SHARE * d_k[:, :1]
-    rows, cols_k = np.nonzero(tied)
-    b = order[rows, cols_k]
-    closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
-    share = np.zeros_like(tied)
-    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance)
-    seen = share.any(axis=1)
-    for c in np.unique(ops.components):
-        members = ops.components == c
-        if not seen[members].any():
-            share[members] = tied[members]
+    order, d_k, tied, share, _ = visible_bones(v, ops, bones, depth_at, tolerance, candidates)
     owner = bones.owner[order]
     nearest = nearest_bone_weights(tied, d_k, owner, heat, n_joints)
     fl = lambda a: np.asarray(a, dtype)

@@ -91,6 +91,34 @@ def heat_operators(vertices, faces) -> HeatOperators:
                          components(good, len(v)), int(len(f) - len(good)))
 
 
+def visible_bones(v: np.ndarray, ops: HeatOperators, bones: Bones, depth_at, tolerance: float,
+                  candidates: int = 8, facing: float = 0.0):
+    """Which bones each vertex takes heat from: its `candidates` nearest bones by distance (order,
+    (n, k); distances d_k), those within SHARE of the nearest (tied), and of those the ones it sees
+    (share; Pinocchio tests only the nearest and tied). A component that sees no bone takes its tied
+    ones; their indices are the last value returned."""
+    extent = float(np.ptp(v, axis=0).max())
+    dist, t = point_segment_distance(v, bones.start, bones.end)
+    dist = np.maximum(dist, 1e-5 * extent)
+    k = min(candidates, len(bones))
+    order = np.argsort(dist, axis=1)[:, :k]
+    d_k = np.take_along_axis(dist, order, 1)
+    tied = d_k <= SHARE * d_k[:, :1]
+    rows, cols_k = np.nonzero(tied)
+    b = order[rows, cols_k]
+    closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
+    share = np.zeros_like(tied)
+    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance, facing=facing)
+    seen = share.any(axis=1)
+    fallback = []
+    for c in np.unique(ops.components):
+        members = ops.components == c
+        if not seen[members].any():
+            share[members] = tied[members]
+            fallback.append(int(c))
+    return order, d_k, tied, share, fallback
+
+
 def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance: float, *,
               heat: float = 3.0, candidates: int = 8, facing: float = 0.0,
               operators: HeatOperators | None = None):
@@ -105,27 +133,10 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
     f = np.asarray(faces, dtype=np.int64)
     n = len(v)
     ops = heat_operators(v, f) if operators is None else operators
-    extent = float(np.ptp(v, axis=0).max())
-    dist, t = point_segment_distance(v, bones.start, bones.end)
-    dist = np.maximum(dist, 1e-5 * extent)
-    k = min(candidates, len(bones))
-    order = np.argsort(dist, axis=1)[:, :k]
-    d_k = np.take_along_axis(dist, order, 1)
-    tied = d_k <= SHARE * d_k[:, :1]
-    rows, cols_k = np.nonzero(tied)  # only the nearest (and tied) bones are tested (Pinocchio)
-    b = order[rows, cols_k]
-    closest = bones.start[b] + t[rows, b][:, None] * (bones.end - bones.start)[b]
-    share = np.zeros_like(tied)
-    share[rows, cols_k] = visibility(v[rows], ops.normals[rows], closest, depth_at, tolerance,
-                                     facing=facing)
-    diag: dict = {"method": "heat", "fallback_components": [], "degenerate_faces": ops.degenerate_faces}
-    seen = share.any(axis=1)
+    order, d_k, tied, share, fallback = visible_bones(v, ops, bones, depth_at, tolerance, candidates,
+                                                     facing=facing)
+    diag: dict = {"method": "heat", "fallback_components": fallback, "degenerate_faces": ops.degenerate_faces}
     comp = ops.components
-    for c in np.unique(comp):  # a component no bone can see: heat it from its nearest bones
-        members = comp == c
-        if not seen[members].any():
-            share[members] = tied[members]
-            diag["fallback_components"].append(int(c))
     diag["vertices_without_visible_bone"] = int((~share.any(axis=1)).sum())
     diag["components"] = int(comp.max() + 1)
     M = ops.mass
