@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from diffrig import embed, prewarm, refine
+from diffrig import embed, prewarm, refine, refine_aot
 from diffrig.skeleton import Skeleton
 
 
@@ -42,7 +42,7 @@ def test_arg_spec_is_what_build_makes(small_problem, template):
 @pytest.fixture()
 def aot_env(tmp_path, monkeypatch):
     """A private folder for the exported solve (the child inherits the environment)."""
-    monkeypatch.setenv(refine.AOT_ENV, str(tmp_path / "aot"))
+    monkeypatch.setenv(refine_aot.AOT_ENV, str(tmp_path / "aot"))
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     return tmp_path

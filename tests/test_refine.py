@@ -172,22 +172,24 @@ def test_calibration_depends_on_the_section_not_on_where_the_joint_was(small_pro
 
 
 def test_ahead_of_time_solve_matches_the_jitted_one(small_problem, refined, tmp_path, monkeypatch):
-    """With refine.AOT_ENV set (the CLI), the solve is exported once to that folder, read back by
+    """With refine_aot.AOT_ENV set (the CLI), the solve is exported once to that folder, read back by
     later processes (simulated by clearing the in-memory table), and gives the jitted result."""
     p = small_problem
-    monkeypatch.setenv(refine.AOT_ENV, str(tmp_path))
-    monkeypatch.setattr(refine, "_AOT", {})
+    from diffrig import refine_aot
+
+    monkeypatch.setenv(refine_aot.AOT_ENV, str(tmp_path))
+    monkeypatch.setattr(refine_aot, "_AOT", {})
     first = refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
     (artifact,) = tmp_path.glob("refine-*.jaxexport")
-    monkeypatch.setattr(refine, "_AOT", {})
-    monkeypatch.setattr(refine, "_export", lambda *a: pytest.fail("exported again instead of reading"))
+    monkeypatch.setattr(refine_aot, "_AOT", {})
+    monkeypatch.setattr(refine_aot, "_export", lambda *a: pytest.fail("exported again instead of reading"))
     again = refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
     assert list(tmp_path.glob("refine-*.jaxexport")) == [artifact]
     for out in (first, again):
         np.testing.assert_allclose(out.positions, refined.positions, atol=1e-5)
         assert out.steps == refined.steps and out.energy_after == pytest.approx(refined.energy_after, rel=1e-5)
     # an unusable artifact falls back to the jitted solve
-    monkeypatch.setattr(refine, "_AOT", {})
+    monkeypatch.setattr(refine_aot, "_AOT", {})
     artifact.write_bytes(b"not an export")
     bad = refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
     np.testing.assert_allclose(bad.positions, refined.positions, atol=1e-6)

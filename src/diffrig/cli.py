@@ -22,7 +22,7 @@ def _enable_compilation_cache() -> None:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-    # and ahead-of-time copies of the refinement's solve (see refine.AOT_ENV): no tracing at start
+    # and ahead-of-time copies of the refinement's solve (see refine_aot.AOT_ENV): no tracing at start
     os.environ.setdefault("DIFFRIG_AOT_CACHE", cache.rstrip(os.sep) + "-aot")
 
 

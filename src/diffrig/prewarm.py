@@ -2,7 +2,7 @@
 machine's other core while the main process reads the mesh, discretizes and embeds.
 
 A fresh `diffrig rig` spends about 0.6-0.8 s importing JAX and loading the refinement's exported,
-compiled solve (`refine.prepare_solve`) before it can refine, and about as long before that reading
+compiled solve (`refine_aot.prepare_solve`) before it can refine, and about as long before that reading
 the mesh and searching for the embedding, which needs no JAX. `SolverProcess` starts a child Python
 process (`python -m diffrig.prewarm`) that does the first while the parent does the second; the
 parent then sends `refine.build_arrays`' numpy arrays through a pipe and gets the solve's outputs
@@ -123,7 +123,7 @@ def _serve(stdin, stdout) -> None:
     the pipe."""
     import jax  # noqa: F401 - the slow part, done before the template arrives
 
-    from . import refine
+    from . import refine, refine_aot
 
     while True:
         try:
@@ -131,7 +131,7 @@ def _serve(stdin, stdout) -> None:
         except EOFError:
             return
         if message[0] == "prepare":
-            refine.prepare_solve(*message[1:])
+            refine_aot.prepare_solve(*message[1:])
             continue
         _, params, data, y0, max_steps = message
         try:

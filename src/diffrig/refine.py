@@ -30,7 +30,6 @@ smooth terms and approximate across the field's cell faces.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -348,7 +347,7 @@ def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertic
 def arg_spec(sk: Skeleton, field_side: int = FIELD_SIDE) -> list:
     """[(shape, dtype string)] of the leaves of `build`'s (params, data) (the fields padded to the
     cube) and of y0 for this skeleton at the default grid resolution, known before any mesh is read:
-    a solve compiled for them in advance serves the rig (`prepare_solve`)."""
+    a solve compiled for them in advance serves the rig (`refine_aot.prepare_solve`)."""
     n = len(sk)
     shaped = lambda *shape: np.broadcast_to(np.float32(0), shape)
     data = RefineData(
@@ -530,105 +529,6 @@ def _solve_jit(params, data, y0, max_steps, rtol, atol):
     return _jitted(_solve_impl)(params, data, y0, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
-# Ahead-of-time copies of `refine`'s compiled solve (jax.export), for short-lived processes (the CLI):
-# a fresh process that finds one skips tracing optimistix's solver, and even importing optimistix,
-# about 1.2 s of a cold `diffrig rig`. Set AOT_ENV to a folder to use it; the artifacts are keyed by
-# the jax/jaxlib versions, this file, the solver libraries and the argument shapes, and serve only
-# the machine that made them (CPU custom calls such as LAPACK's are exported without their
-# cross-version guarantees). Without the variable, or if anything fails, the jitted path is used.
-AOT_ENV = "DIFFRIG_AOT_CACHE"
-_AOT: dict = {}
-
-
-def _aot_key(args, max_steps: int) -> str:
-    import jax
-    import jaxlib
-    from importlib.metadata import version
-
-    h = hashlib.sha256()
-    h.update(Path(__file__).read_bytes())
-    for pkg in ("optimistix", "equinox", "lineax"):
-        h.update(f"{pkg}={version(pkg)};".encode())
-    h.update(f"jax={jax.__version__};jaxlib={jaxlib.__version__};{jax.default_backend()};"
-             f"steps={max_steps};".encode())
-    for leaf in jax.tree_util.tree_leaves(args):
-        h.update(f"{leaf.shape}{leaf.dtype};".encode())
-    return h.hexdigest()[:24]
-
-
-def _flat_solve(max_steps):
-    def fn(p, d, y0):
-        return _solve_with_energies(RefineParams(*p), RefineData(*d), y0, max_steps)
-    return fn
-
-
-def _export(args, max_steps: int) -> bytes:
-    """Serialised jax.export of the solve for these argument shapes (traces optimistix)."""
-    import re
-
-    import jax
-
-    fn = jax.jit(_flat_solve(max_steps))
-    targets = set(re.findall(r"custom_call @([A-Za-z0-9_.]+)", fn.lower(*args).as_text()))
-    checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in sorted(targets)]
-    return jax.export.export(fn, disabled_checks=checks)(*args).serialize()
-
-
-def _aot_call(cache: Path, args, max_steps: int, key: str | None = None):
-    """The solve for `args`' shapes (arrays or jax.ShapeDtypeStructs) from its exported copy in
-    `cache`, made there on first use; kept in memory under `key` (`_aot_key`'s, computed if None)."""
-    import jax
-
-    key = _aot_key(args, max_steps) if key is None else key
-    call = _AOT.get(key)
-    if call is None:
-        path = cache / f"refine-{key}.jaxexport"
-        if path.exists():
-            blob = path.read_bytes()
-        else:
-            blob = _export(args, max_steps)
-            cache.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(blob)
-            os.replace(tmp, path)
-        call = _AOT[key] = jax.jit(jax.export.deserialize(bytearray(blob)).call)
-    return call
-
-
-def _aot_solve(cache: Path, params, data, y0, max_steps: int):
-    """`_solve_with_energies` through an exported copy in `cache` (made there on first use), or None
-    if that cannot be done (no flatbuffers, unwritable folder, an unexportable program...)."""
-    try:
-        return _aot_call(cache, (list(params), list(data), y0), max_steps)(list(params), list(data), y0)
-    except Exception:  # noqa: BLE001 - any failure falls back to the ordinary jitted solve
-        return None
-
-
-def prepare_solve(spec: list, n_params: int, max_steps: int = 100) -> bool:
-    """Load and compile, before any mesh is read, the exported solve for the argument shapes `spec`
-    (`arg_spec`; the first n_params leaves are RefineParams'), from the folder named by AOT_ENV. A
-    later `refine` with those shapes runs it at once. False where that cannot be done."""
-    import jax
-
-    aot = os.environ.get(AOT_ENV)
-    if not aot:
-        return False
-    leaves = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in spec]
-    args = (leaves[:n_params], leaves[n_params:-1], leaves[-1])
-    try:
-        key = _aot_key(args, max_steps)
-        _AOT[key] = compiled = _aot_call(Path(aot), args, max_steps, key).lower(*args).compile()
-        # one run on zeros (all weights 0: converged at the first step) sets up the program's
-        # buffers and threads, ~0.05 s that the first real solve would otherwise spend
-        zeros = [np.zeros(leaf.shape, leaf.dtype) for leaf in leaves]
-        data = RefineData(*zeros[n_params:-1])
-        data = data._replace(spacing=np.float32(1.0), free_index=np.arange(len(data.free_index), dtype=np.int32))
-        compiled(zeros[:n_params], list(data), zeros[-1])
-    except Exception:  # noqa: BLE001 - the solve is then loaded when it is first called
-        return False
-    return True
-
-
 from .diff.calibration import (HEIGHT_OFFSETS, LEVEL_CENTRED, MIDLINE, ON_CHORD,  # noqa: E402
                                SECTION_OFFSETS)
 
@@ -645,11 +545,13 @@ def calibrate(positions: np.ndarray, sk: Skeleton, vertices: np.ndarray, faces: 
 
 
 def solve_arrays(params, data, y0, max_steps: int = 100) -> tuple:
-    """`refine`'s solve in this process, through the exported copy where AOT_ENV names a folder:
+    """`refine`'s solve in this process, through the exported copy where `refine_aot.AOT_ENV` names a folder:
     (x, steps, ok, energy before, energy after) as numpy arrays."""
+    from . import refine_aot
+
     params, data, y0 = to_device((params, padded(data), y0))
-    aot = os.environ.get(AOT_ENV)
-    out = _aot_solve(Path(aot), params, data, y0, max_steps) if aot else None
+    aot = os.environ.get(refine_aot.AOT_ENV)
+    out = refine_aot.solve(Path(aot), params, data, y0, max_steps) if aot else None
     if out is None:
         out = _jitted(_solve_with_energies)(params, data, y0, max_steps=max_steps)
     return tuple(np.asarray(o) for o in out)
