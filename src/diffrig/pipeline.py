@@ -109,9 +109,9 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
     (default: `humanoid()`); fix_orientation: None (default) rotates a mesh that lies down, faces
     away or leans to one side (`tilt.level`) into +Y up, facing +Z where the tests are sure; True
     also where they are not; False never rotates; refine: run the JAX refinement after the A* search;
-    skin: 'auto', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s methods);
-    skin_prior: for 'learned' and 'fitted', the artist's conventions to start from (`skin.skin`'s `prior`: 'auto',
-    None, a name, a path or a SkinPrior);
+    skin: 'auto', 'learned', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s
+    methods); skin_prior: for 'learned' and 'fitted', the artist's conventions to start from
+    (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
     progress: optional callable receiving each stage's name as it starts;
     solver: where the refinement's solve runs (`refine.refine`'s `solver`; the CLI passes a
     `prewarm.SolverProcess`); default: in this process.
