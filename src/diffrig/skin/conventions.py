@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .prior import read_format_json
 from .roles import ROLES, joint_roles, role_indices
 
 FORMAT = "diffrig-skin-conventions/1"
@@ -83,15 +84,7 @@ class Conventions:
 def load_conventions(path=SHIPPED) -> Conventions:
     """Conventions from a JSON file (default: the shipped ones). Raises ValueError (one line)."""
     p = os.fspath(path)
-    try:
-        with open(p) as fh:
-            d = json.load(fh)
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read skin conventions ({exc.strerror or exc})") from None
-    except ValueError:
-        raise ValueError(f"{p}: not a JSON file of skin conventions") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise ValueError(f"{p}: not skin conventions (expected format '{FORMAT}')")
+    d = read_format_json(p, FORMAT, "skin conventions")
     try:
         biases = {str(k): float(v) for k, v in d["biases"].items() if k in ROLES}
         sharp = {str(k): float(v) for k, v in d["sharpness"].items() if k in ROLES}

@@ -87,20 +87,27 @@ class SkinPrior:
         os.replace(tmp, path)
 
 
+def read_format_json(p: str, fmt: str, what: str) -> dict:
+    """The JSON object in file p whose "format" is fmt; a one-line ValueError naming p and `what` it
+    should hold otherwise."""
+    try:
+        with open(p) as fh:
+            d = json.load(fh)
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
+    except ValueError:
+        raise ValueError(f"{p}: not a JSON file of {what}") from None
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        raise ValueError(f"{p}: not {what} (expected format '{fmt}')")
+    return d
+
+
 def load_prior(path_or_name) -> SkinPrior:
     """A prior from a JSON file, or a shipped one by name ('mh_base'). Raises ValueError (one line)."""
     p = os.fspath(path_or_name)
     if not os.path.isfile(p) and (PRIORS_DIR / f"{p}.json").is_file():
         p = os.fspath(PRIORS_DIR / f"{p}.json")
-    try:
-        with open(p) as fh:
-            d = json.load(fh)
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read skin prior ({exc.strerror or exc})") from None
-    except ValueError:
-        raise ValueError(f"{p}: not a JSON skin prior") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise ValueError(f"{p}: not a skin prior (expected format '{FORMAT}')")
+    d = read_format_json(p, FORMAT, "a skin prior")
     try:
         biases = {str(k): float(v) for k, v in d["biases"].items()}
         sharpness = float(d["sharpness"])
