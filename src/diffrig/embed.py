@@ -501,6 +501,8 @@ def arms_raised(sk: Skeleton) -> Skeleton | None:
     """The template with each arm (the subtree of `left_shoulder` / `right_shoulder`) turned about
     its shoulder until the shoulder → hand end line is level, pointing out along ±X: a T-pose, for
     characters whose level arms the A-pose template does not find. None without those joints."""
+    from .motion.rotations import rotation_between  # a second try only: not on every rig's import
+
     pos = np.array(sk.positions, np.float64)
     kids = sk.children
     for side in ("left", "right"):
@@ -509,10 +511,7 @@ def arms_raised(sk: Skeleton) -> Skeleton | None:
             return None
         s, h = (sk.index(n) for n in names)
         u = _unit(pos[h] - pos[s])
-        v = _unit(np.array([np.sign(u[0]) or 1.0, 0.0, u[2]]))
-        axis, c = np.cross(u, v), float(np.dot(u, v))
-        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        rot = np.eye(3) + k + k @ k / (1.0 + c)  # Rodrigues: u onto v (never opposite here)
+        rot = rotation_between(u, np.array([np.sign(u[0]) or 1.0, 0.0, u[2]]))
         todo, sub = list(kids[s]), []
         while todo:
             j = todo.pop()

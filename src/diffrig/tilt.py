@@ -60,8 +60,8 @@ def level(m: Mesh) -> Mesh:
     theta, gain = roll(m.vertices)
     if abs(theta) < ROLL_MIN or gain > ROLL_GAIN:
         return m
-    t = np.radians(-theta)
-    c, s = np.cos(t), np.sin(t)
-    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return turned(m, turn, f"leaning {abs(theta):.1f}° to its {'left' if theta < 0 else 'right'}, "
-                           "levelled by its mirror plane")
+    from .motion.rotations import axis_rotation  # a tilted mesh only: not on every rig's import
+
+    return turned(m, axis_rotation(2, np.radians(-theta)),
+                  f"leaning {abs(theta):.1f}° to its {'left' if theta < 0 else 'right'}, levelled by its "
+                  "mirror plane")

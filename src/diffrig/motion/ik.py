@@ -23,6 +23,8 @@ import os
 
 import numpy as np
 
+from .rotations import axis_angle, rotation_between
+
 REACH = 0.999  # a limb reaches at most this fraction of its length (a straight knee has no plane)
 GN_STEPS = 4
 GN_DAMPING = 1e-4
@@ -30,30 +32,6 @@ CHUNK = 64  # frames × legs per compiled call (fixed, so no clip length compile
 WEIGHTS = (10.0, 30.0, 0.3)  # goal, floor, increment size
 FLOOR_MARGIN = 0.002  # the analytic toe turn keeps the toe end this × height above its clearance
 POLISH_TOL = 1e-4  # leg-frames whose goals or floor the analytic pose misses by more (× height) are polished
-
-
-# ------------------------------------------------------------------------------------ numpy rotations
-def rotation_between(a, b) -> np.ndarray:
-    """(..., 3, 3) minimal rotations taking directions a (..., 3) to directions b."""
-    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
-    v = np.cross(a, b)
-    c = np.einsum("...i,...i->...", a, b)
-    K = _skew(v)
-    return np.eye(3) + K + (K @ K) / np.maximum(1.0 + c, 1e-9)[..., None, None]
-
-
-def axis_angle(axis, angle) -> np.ndarray:
-    """(..., 3, 3) rotations by angle (...,) about unit axes (..., 3)."""
-    K = _skew(axis)
-    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
-
-
-def _skew(v) -> np.ndarray:
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    return K - np.swapaxes(K, -1, -2)
 
 
 def _local(G, R) -> np.ndarray:

@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .rotations import rotation_between
+
 FEET = ("left_ankle", "left_toe", "right_ankle", "right_toe")
 FLOOR_JOINTS = ("left_ankle", "left_toe", "left_toe_end", "right_ankle", "right_toe", "right_toe_end")
 EFFECTORS = ("left_wrist", "right_wrist", "left_ankle", "right_ankle")
@@ -175,18 +177,6 @@ def _rest_of(motion) -> np.ndarray:
     return _REST["rest"]
 
 
-def _rotation_between(a, b) -> np.ndarray:
-    """The minimal rotation taking unit vector a to unit vector b."""
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    if c < -1 + 1e-9:  # opposite: any perpendicular axis
-        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        axis /= np.linalg.norm(axis)
-        return 2 * np.outer(axis, axis) - np.eye(3)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1 + c)
-
-
 def _kabsch(a, b) -> np.ndarray:
     """Rotation R minimising Σ |R a_i - b_i|² for unit direction rows a, b."""
     U, _, Vt = np.linalg.svd(b.T @ a)
@@ -218,7 +208,7 @@ def rest_offsets(target: Target, motion, src_of: np.ndarray) -> np.ndarray:
             else:
                 stack.extend(ch[c])
         if len(pairs) == 1:
-            Q[j] = _rotation_between(*pairs[0])
+            Q[j] = rotation_between(*pairs[0])
         elif len(pairs) > 1:
             Q[j] = _kabsch(np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]))
     return Q

@@ -1,8 +1,9 @@
-"""Rotation maths and forward kinematics in numpy (no JAX): axis and Euler-angle rotations, matrix <->
-quaternion conversions, slerp, and `forward_kinematics_np`.
+"""Rotation maths and forward kinematics in numpy (no JAX): axis, axis-angle and Euler-angle rotations,
+the minimal rotation between two directions, matrix <-> quaternion conversions, slerp, and
+`forward_kinematics_np`.
 
 The one numpy implementation of each, used by the BVH reader and writer, the up-axis detection, the
-joint name maps and the retargeted clip's positions; `fk.py` holds the JAX versions and re-exports
+joint name maps, the retargeting and its IK, and the embedding's T-posed template; `fk.py` holds the JAX versions and re-exports
 these with a `_np` suffix. Conventions: column vectors, Euler angles in radians composed in the order
 written ("ZYX" means Rz @ Ry @ Rx), quaternions (x, y, z, w) as glTF stores them.
 """
@@ -26,6 +27,41 @@ def axis_rotation(axis: int, angle) -> np.ndarray:
     m[..., i, j] = -s
     m[..., j, i] = s
     return m
+
+
+def _skew(v) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices of vectors (..., 3)."""
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    return K - np.swapaxes(K, -1, -2)
+
+
+def axis_angle(axis, angle) -> np.ndarray:
+    """(..., 3, 3) rotations by angle (...,) about unit axes (..., 3) (Rodrigues)."""
+    K = _skew(np.asarray(axis, np.float64))
+    angle = np.asarray(angle, np.float64)
+    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+
+
+def rotation_between(a, b) -> np.ndarray:
+    """(..., 3, 3) minimal rotations taking directions a (..., 3) to directions b; for opposite
+    directions, the half turn about an axis perpendicular to a."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    c = np.einsum("...i,...i->...", a, b)
+    K = _skew(np.cross(a, b))
+    r = np.eye(3) + K + (K @ K) / np.maximum(1.0 + c, 1e-9)[..., None, None]
+    opposite = c < -1 + 1e-9
+    if np.any(opposite):
+        other = np.where((np.abs(a[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        axis = np.cross(a, other)
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        half = 2 * axis[..., :, None] * axis[..., None, :] - np.eye(3)
+        r = np.where(opposite[..., None, None], half, r)
+    return r
 
 
 def euler_to_matrix(angles, order: str) -> np.ndarray:
