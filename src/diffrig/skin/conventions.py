@@ -25,14 +25,13 @@ validates the result on sources it never saw).
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .prior import read_format_json
+from .prior import read_format_json, write_json
 from .roles import ROLES, joint_roles, role_indices
 
 FORMAT = "diffrig-skin-conventions/1"
@@ -72,13 +71,8 @@ class Conventions:
                 "source": dict(self.source)}
 
     def save(self, path) -> None:
-        """Write JSON atomically (a temporary name, then rename)."""
-        path = os.fspath(path)
-        tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
+        """Write JSON atomically (`write_json`)."""
+        write_json(path, self.to_dict())
 
 
 def load_conventions(path=SHIPPED) -> Conventions:

@@ -78,13 +78,22 @@ class SkinPrior:
                 "biases": dict(self.biases), "source": dict(self.source)}
 
     def save(self, path) -> None:
-        """Write JSON atomically (a temporary name, then rename)."""
-        path = os.fspath(path)
-        tmp = f"{path}.tmp{os.getpid()}"
+        """Write JSON atomically (`write_json`)."""
+        write_json(path, self.to_dict())
+
+
+def write_json(path, d: dict) -> None:
+    """Write d as JSON atomically: to a temporary name beside `path`, then renamed over it."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
         with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
+            json.dump(d, fh, indent=1)
             fh.write("\n")
         os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def read_format_json(p: str, fmt: str, what: str) -> dict:
