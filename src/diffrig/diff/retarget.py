@@ -112,20 +112,12 @@ def prepare(target, motion, frames: slice | None = None, dtype=np.float64) -> Cl
                 f(motion.frame_time), tuple(target.parents), tuple(legs))
 
 
-def forward_kinematics(offsets, rotations, root, parents):
-    """Positions (F, J, 3) and global rotations (F, J, 3, 3) of local rotations relative to the bind
-    pose, bones `offsets` (J, 3), root positions (F, 3)."""
+def _offsets(joints, parents):
+    """(J, 3) bone offsets of joints (J, 3): each joint from its parent, the root's position for it."""
     import jax.numpy as jnp
 
-    G, X = [], []
-    for j, p in enumerate(parents):
-        if p < 0:
-            G.append(rotations[:, j])
-            X.append(root)
-        else:
-            G.append(G[p] @ rotations[:, j])
-            X.append(X[p] + jnp.einsum("fab,b->fa", G[p], offsets[j]))
-    return jnp.stack(X, 1), jnp.stack(G, 1)
+    par = np.maximum(np.asarray(parents), 0)
+    return jnp.where((np.asarray(parents) >= 0)[:, None], joints - joints[par], joints)
 
 
 def leg_length(joints, clip: Clip):
@@ -166,11 +158,10 @@ def leg_problems(joints, clip: Clip):
     import jax
     import jax.numpy as jnp
 
-    parents = clip.parents
-    par = np.maximum(np.asarray(parents), 0)
-    offsets = jnp.where((np.asarray(parents) >= 0)[:, None], joints - joints[par], joints)
+    from ..motion.fk import forward_kinematics
+
     root = root_path(joints, clip)
-    x, G = forward_kinematics(offsets, clip.rotations, root, parents)
+    x, G = forward_kinematics(clip.parents, _offsets(joints, clip.parents), clip.rotations, root)
     F = x.shape[0]
     args = []
     for s, js in enumerate(clip.legs):
@@ -214,11 +205,9 @@ def retarget(joints, clip: Clip, **solve):
 
 def positions(joints, rotations, root, clip: Clip):
     """(F, J, 3) joint positions of a retargeted clip."""
-    import jax.numpy as jnp
+    from ..motion.fk import forward_kinematics
 
-    par = np.maximum(np.asarray(clip.parents), 0)
-    offsets = jnp.where((np.asarray(clip.parents) >= 0)[:, None], joints - joints[par], joints)
-    return forward_kinematics(offsets, rotations, root, clip.parents)[0]
+    return forward_kinematics(clip.parents, _offsets(joints, clip.parents), rotations, root)[0]
 
 
 def foot_sliding(joints, rotations, root, clip: Clip):
