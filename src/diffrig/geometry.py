@@ -7,6 +7,7 @@ a limb at a joint.
 
 from __future__ import annotations
 
+import atexit
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +89,10 @@ def surface_queries(vertices, faces) -> SurfaceQueries:
 def clear_surface_queries() -> None:
     """Forget the cached search trees (benchmarks time each rig with its own, as a new mesh has)."""
     _QUERIES.clear()
+
+
+# libigl's trees freed before the interpreter tears its extension down (else nanobind reports leaks)
+atexit.register(clear_surface_queries)
 
 
 @dataclass(frozen=True)
