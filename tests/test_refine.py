@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffrig import refine
+from diffrig import refine, refine_solve
 
 N_DIRECTIONS = 3
 EPS = 3e-3  # template units are standing heights (~1): a 0.3 % perturbation
@@ -114,11 +114,40 @@ def refined(small_problem):
     return refine.refine(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
 
 
-def test_refinement_does_not_increase_energy(refined):
-    assert np.isfinite(refined.energy_before) and np.isfinite(refined.energy_after)
-    print(f"\nenergy {refined.energy_before:.4f} -> {refined.energy_after:.4f} in {refined.steps} steps")
-    assert refined.energy_after <= refined.energy_before
-    assert refined.steps > 0
+# Relative to the start's, the gradient left at the returned joints: the solve stops when a step
+# changes the joints by less than rtol = 1e-4 of their size, which leaves a gradient of about that
+# order; ten times it still tells a converged solve from one stopped early.
+GRAD_AT_MINIMUM = 1e-3
+DESCENT_STEPS = (1e-4, 1e-3, 1e-2)  # normalised units: mesh heights (~1)
+
+
+def test_refined_joints_are_a_minimum_of_the_energy(refined, small_problem):
+    """First-order optimality of what `refine` returns: the energy's gradient with respect to the free
+    joints (jax.grad of `refine.energy`; leaves are held) has all but vanished there next to its size
+    at the discrete embedding, and no step down that gradient lowers the energy. The reported
+    energies are those of the start and of the returned joints."""
+    import jax
+    import jax.numpy as jnp
+
+    p = small_problem
+    params, data = refine.build(p.disc, p.skeleton, p.embedding.positions, p.mesh.vertices, p.mesh.faces)
+    free = np.asarray(data.free_index)
+    energy = jax.jit(lambda y: refine.energy(y, (params, data)))
+    grad = jax.jit(jax.grad(lambda y: refine.energy(y, (params, data))))
+    y0 = jnp.asarray(p.embedding.positions[free], jnp.float32)
+    y1 = jnp.asarray(refined.positions[free], jnp.float32)
+    e0, e1 = float(energy(y0)), float(energy(y1))
+    g0, g1 = np.asarray(grad(y0)), np.asarray(grad(y1))
+    ratio = float(np.linalg.norm(g1) / np.linalg.norm(g0))
+    print(f"\nenergy {e0:.4f} -> {e1:.4f} in {refined.steps} steps; |grad| {np.linalg.norm(g0):.4g} -> "
+          f"{np.linalg.norm(g1):.4g} (ratio {ratio:.2e})")
+    assert refined.energy_before == pytest.approx(e0, rel=1e-5)
+    assert refined.energy_after == pytest.approx(e1, rel=1e-5)
+    assert np.isfinite(g0).all() and np.linalg.norm(g0) > 0
+    assert ratio < GRAD_AT_MINIMUM
+    down = -g1 / np.linalg.norm(g1)
+    for h in DESCENT_STEPS:
+        assert float(energy(y1 + h * down)) >= e1, f"a step of {h} down the gradient lowers the energy"
 
 
 def test_refinement_keeps_leaves_and_stays_inside(refined, small_problem):
@@ -280,8 +309,8 @@ def test_written_out_section_jacobians_are_forward_modes(small_problem):
                         jnp.float32)
         args = (x[parent], x, x[data.first_child], jnp.asarray(data.surface),
                 jnp.asarray(data.centre_radius))
-        forward = jax.vmap(jax.jacfwd(refine._section_offset, argnums=(0, 1, 2)))(*args)
-        written = jax.vmap(refine._section_jacobians)(*args)
+        forward = jax.vmap(jax.jacfwd(refine_solve._section_offset, argnums=(0, 1, 2)))(*args)
+        written = jax.vmap(refine_solve._section_jacobians)(*args)
         for a, b in zip(forward, written):
             a, b = np.asarray(a), np.asarray(b)
             assert np.abs(a).max() > 1.0  # a real dependence, not a zero block
@@ -289,7 +318,7 @@ def test_written_out_section_jacobians_are_forward_modes(small_problem):
 
 
 def test_levenberg_marquardt_matches_optimistix_own():
-    """`refine.levenberg_marquardt` (normal equations kept per accepted point) takes optimistix's own
+    """`refine_solve.LevenbergMarquardt` (normal equations kept per accepted point) takes optimistix's own
     Levenberg–Marquardt path: the same minimum on a banana (Rosenbrock residuals, from a start on the
     far side of the valley, where the trust region rejects a trial), within float32 rounding of
     the same steps."""
@@ -309,7 +338,7 @@ def test_levenberg_marquardt_matches_optimistix_own():
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
     ref = jax.jit(lambda: solve(own))()
-    ours = jax.jit(lambda: solve(refine.levenberg_marquardt(1e-6, 1e-7)))()
+    ours = jax.jit(lambda: solve(refine_solve.LevenbergMarquardt(1e-6, 1e-7)))()
     assert bool(ours[2])
     np.testing.assert_allclose(np.asarray(ours[0]), [1.0, 1.0, 1.0], atol=1e-4)
     np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref[0]), atol=1e-5)

@@ -1,13 +1,14 @@
 """A solver process for the command line: JAX and the refinement's compiled solve, made ready on the
 machine's other core while the main process reads the mesh, discretizes and embeds.
 
-A fresh `diffrig rig` spends about 0.6-0.8 s importing JAX and loading the refinement's exported,
-compiled solve (`refine_aot.prepare_solve`) before it can refine, and about as long before that reading
-the mesh and searching for the embedding, which needs no JAX. `SolverProcess` starts a child Python
-process (`python -m diffrig.prewarm`) that does the first while the parent does the second; the
-parent then sends `refine.build_arrays`' numpy arrays through a pipe and gets the solve's outputs
-back. The parent never imports JAX. Anything that goes wrong in the child (it cannot start, dies,
-answers garbage) makes the call return None, and `refine.refine` solves in-process as before.
+Importing JAX and loading the refinement's exported, compiled solve (`refine_aot.prepare_solve`)
+takes about as long as reading the mesh and searching for the embedding, which needs no JAX.
+`SolverProcess` starts a child Python process (`python -m diffrig.solver_child`) that does the first
+while the parent does the second; the parent then sends `refine.build_arrays`' numpy arrays through
+a pipe and gets the solve's outputs back. The parent never imports JAX, and this module imports
+nothing but the standard library, so the child starts before the parent imports numpy. Anything that
+goes wrong in the child (it cannot start, dies, answers garbage) makes the call return None, and
+`refine.refine` then solves in this process.
 
 Messages are pickles over the child's stdin / stdout, between two processes of the same program.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 import importlib
 import os
 import pickle
+import select
 import subprocess
 import sys
 
@@ -39,24 +41,18 @@ class SolverProcess:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
         self._proc = None
         try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "diffrig.prewarm"], stdin=subprocess.PIPE,
+            self._proc = subprocess.Popen([sys.executable, "-m", "diffrig.solver_child"], stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
         except OSError:
             self._proc = None
 
     def prepare(self, template, max_steps: int = 100) -> None:
         """Have the child compile the solve for this template's shapes (`refine.arg_spec`)."""
-        from . import refine
-
         if self._proc is None:
             return
         try:
-            spec = refine.arg_spec(template)
-        except Exception:  # noqa: BLE001 - a template the embedding will refuse with its own message
-            return
-        try:
-            self._send(("prepare", spec, len(refine.RefineParams._fields), max_steps))
-        except OSError:
+            self._send(("prepare", template, max_steps))
+        except (OSError, pickle.PicklingError):
             self.close()
 
     def _send(self, message) -> None:
@@ -82,11 +78,9 @@ class SolverProcess:
 
     def _answers_within(self, seconds: float) -> bool:
         """Whether the child's answer starts arriving (or its pipe closes) within `seconds`."""
-        import select
-
         try:
             ready, _, _ = select.select([self._proc.stdout], [], [], max(seconds, 0.0))
-        except (OSError, ValueError):  # a pipe select cannot wait on (not POSIX): wait as before
+        except (OSError, ValueError):  # a pipe select cannot wait on (not POSIX): wait for the answer
             return True
         return bool(ready)
 
@@ -116,35 +110,3 @@ def solver_process(meanwhile=()) -> SolverProcess | None:
     if os.environ.get(ENV, "1") == "0":
         return None
     return SolverProcess(meanwhile)
-
-
-def _serve(stdin, stdout) -> None:
-    """The child: import JAX, prepare the solve, then answer solve requests until the parent closes
-    the pipe."""
-    import jax  # noqa: F401 - the slow part, done before the template arrives
-
-    from . import refine, refine_aot
-
-    while True:
-        try:
-            message = pickle.load(stdin)
-        except EOFError:
-            return
-        if message[0] == "prepare":
-            refine_aot.prepare_solve(*message[1:])
-            continue
-        _, params, data, y0, max_steps = message
-        try:
-            out = refine.solve_arrays(refine.RefineParams(*params), refine.RefineData(*data), y0, max_steps)
-            reply = ("ok", out)
-        except Exception as exc:  # noqa: BLE001 - reported to the parent, which solves itself
-            reply = ("error", f"{type(exc).__name__}: {exc}")
-        pickle.dump(reply, stdout, protocol=pickle.HIGHEST_PROTOCOL)
-        stdout.flush()
-
-
-if __name__ == "__main__":
-    # replies go to the original stdout; anything else printed (by JAX, XLA) goes to stderr
-    replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
-    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
-    _serve(sys.stdin.buffer, replies)
