@@ -17,7 +17,8 @@ from diffrig.mesh import mesh_from_arrays
 from diffrig.skeleton import humanoid, read_rignet
 from diffrig.skin import metrics as MT
 from diffrig.skin import Weights, skin
-from diffrig.skin.prior import SkinPrior, learn_prior, load_prior, resolve, shipped
+from diffrig.skin.learn import learn_prior
+from diffrig.skin.prior import SkinPrior, load_prior, resolve, shipped
 
 MH = "meshes/makehuman"
 

@@ -15,7 +15,8 @@ import diffrig
 from diffrig.skeleton import read_rignet, rignet_weights
 from diffrig.skin import metrics as MT
 from diffrig.skin import skin
-from diffrig.skin.conventions import Conventions, blend, load_conventions, roles_of
+from diffrig.skin.conventions import Conventions, load_conventions, roles_of
+from diffrig.skin.learn import blend
 from diffrig.skin.roles import ROLES
 
 # validation characters (sources the shipped conventions never saw) and their folders

@@ -16,9 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..discretize import depth_grid
 from .bones import Bones, skin_bones
+from .conventions import load_conventions, roles_of
 from .heat import bone_heat, normalise
 from .nearest import nearest_joint
+from .prior import resolve
 
 METHODS = ("nearest", "heat", "learned", "fitted")
 DEFAULT = "learned"  # what 'auto' means: the best on the validation sources (benchmarks/results/skin.md)
@@ -48,8 +51,8 @@ class Weights:
 
         Truncation is continuous: the (k+1)-th largest weight is subtracted from the k kept ones
         before normalising, so a joint's weight reaches 0 exactly where it leaves a vertex's top k
-        and neighbouring vertices do not tear apart (cutting the tail off instead raised the edge
-        stretch of the skinned MakeHuman child 6×; see benchmarks/bench_skin.py). A row whose kept
+        and neighbouring vertices do not tear apart (cutting the tail off instead would stretch the
+        edges where a joint leaves the top k). A row whose kept
         weights would all vanish (ties) keeps its plain top k. A skeleton of fewer than k joints is
         padded with (joint 0, weight 0) slots."""
         w = np.asarray(self.matrix if matrix is None else matrix, dtype=np.float64)
@@ -70,8 +73,6 @@ class Weights:
 def visibility_field(vertices, faces, resolution: int = VISIBILITY_RESOLUTION, grid=None):
     """(depth_at, tolerance) for the heat visibility test: from `grid` (a `discretize.Grid` of this
     mesh, e.g. the rig's own) if given, else from a coarse depth grid made here."""
-    from ..discretize import depth_grid
-
     if grid is None:
         grid, _, _ = depth_grid(np.asarray(vertices), np.asarray(faces), resolution=resolution)
     return grid.depth_at, 0.5 * grid.spacing
@@ -106,7 +107,7 @@ def skin(mesh, skeleton, method: str = "auto", *, positions=None, heat: float = 
     start, conv = conventions_for(w, skeleton, p, prior)
     if method == "learned":
         return Weights(start, skeleton.names, "learned", {**diag, "method": "learned", "conventions": conv})
-    from .fit import FitOptions, fit_weights
+    from .fit import FitOptions, fit_weights  # JAX: imported only for 'fitted'
 
     wf, fdiag = fit_weights(v, f, skeleton.parents, p, start, bones, FitOptions(**(fit_options or {})))
     return Weights(wf, skeleton.names, "fitted", {**diag, "method": "fitted", "conventions": conv, "fit": fdiag})
@@ -115,16 +116,12 @@ def skin(mesh, skeleton, method: str = "auto", *, positions=None, heat: float = 
 def conventions_for(heat_w, skeleton, positions, prior="auto"):
     """(bone-heat weights with the conventions `prior` names applied, what was applied and why);
     see `skin`'s prior."""
-    from .prior import resolve
-
     if prior is None or prior == "none":
         return heat_w, {"name": None, "why": "no conventions asked for"}
     if prior != "roles":
         chosen, why = resolve(prior, skeleton.names)
         if chosen is not None:
             return chosen.apply(heat_w, skeleton.names), {"name": chosen.name, "why": why}
-    from .conventions import load_conventions, roles_of
-
     roles = roles_of(skeleton, positions)
     return load_conventions().apply(heat_w, roles), {"name": "roles", "why": "learned across artists, by role",
                                                      "roles": list(roles)}

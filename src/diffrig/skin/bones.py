@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import surface_queries
+
 
 @dataclass(frozen=True)
 class Bones:
@@ -44,8 +46,6 @@ class Bones:
 def _ray_exits(v, f, origins, directions, length: float, steps: int = 512) -> np.ndarray:
     """Distance along each ray (origin, unit direction) at which it first leaves the inside
     (generalised winding number < 1/2), up to `length`; one winding-number call for all rays."""
-    from ..mesh import surface_queries
-
     if len(origins) == 0:
         return np.zeros(0)
     t = np.linspace(0.0, length, steps + 1)[1:]
@@ -72,8 +72,6 @@ def skin_bones(parents, positions, vertices, faces, names=None, *, leaf_length: 
     length; control_depth: a joint outside the mesh by more than this fraction of its largest extent
     is a control (see the module docstring).
     """
-    from ..mesh import surface_queries
-
     parents = np.asarray(parents, dtype=np.int64)
     pos = np.asarray(positions, dtype=np.float64)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -109,8 +107,6 @@ def skin_bones(parents, positions, vertices, faces, names=None, *, leaf_length: 
 
 def controls(positions, vertices, faces, depth: float) -> np.ndarray:
     """(J,) bool: joints outside the mesh by more than `depth` × its largest extent."""
-    from ..mesh import surface_queries
-
     q = np.ascontiguousarray(positions, dtype=np.float64)
     queries = surface_queries(vertices, faces)
     extent = float(np.ptp(vertices, axis=0).max())
@@ -120,9 +116,9 @@ def controls(positions, vertices, faces, depth: float) -> np.ndarray:
 def point_segment_distance(points, start, end):
     """Distances (n, s) from points (n, 3) to segments start → end (s, 3), and the parameters t
     (n, s) of the closest points start + t (end − start). Expanded into dot products (matrix
-    products over points × segments, no (n, s, 3) temporaries): 6× faster on a 13k-vertex mesh.
-    The squared distance is a difference of squares, so a distance is exact to ~1e-8 absolute in
-    the normalised frame (bone heat clamps distances at 1e-5 × the extent anyway)."""
+    products over points × segments, no (n, s, 3) temporaries). The squared distance is a
+    difference of squares, so tiny distances lose relative precision; bone heat clamps distances
+    at 1e-5 × the extent anyway."""
     p = np.asarray(points, dtype=np.float64)
     a = np.asarray(start, dtype=np.float64)
     ab = np.asarray(end, dtype=np.float64) - a

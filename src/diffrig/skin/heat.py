@@ -4,8 +4,8 @@ Each joint's weight w_j is the steady state of heat diffusion over the surface, 
 heated by its nearest *visible* bone:  (-L + M H) w_j = M H p_j, with L the cotangent Laplacian, M the
 lumped mass, H_ii = Σ c / d_ib² over the nearest bones b of vertex i (bones within 1.0001× the nearest
 share) that are visible from it, and p_ij the share of H_ii that belongs to joint j. A vertex whose
-nearest bone is hidden gets no heat and takes its weights from diffusion alone (Pinocchio's rule; trying
-farther visible bones instead was measured worse against ground-truth weights). One sparse LU
+nearest bone is hidden gets no heat and takes its weights from diffusion alone (Pinocchio's rule,
+closer to artists' weights than heating it from farther visible bones). One sparse LU
 factorisation (`factorise`) is reused for every joint; the weights are clipped to [0, 1], values
 ≤ 1e-8 dropped and rows normalised.
 
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 from .bones import Bones, point_segment_distance
 from .laplacian import components, cotangent_laplacian, mass_matrix
@@ -126,8 +127,7 @@ def bone_heat(vertices, faces, bones: Bones, n_joints: int, depth_at, tolerance:
 
     depth_at / tolerance: the inside test for visibility (see `visibility`); heat: c. Pinocchio's
     c = 1 is c = 3 here: its Laplacian sums full cotangents and scales heat by twice the one-ring
-    area, (−2L + 6MH) = 2(−L + 3MH). Measured: c = 3 reproduces its deformation error on
-    mh_female_child to 0.1 %. operators: this mesh's `heat_operators`, if already at hand.
+    area, (−2L + 6MH) = 2(−L + 3MH). operators: this mesh's `heat_operators`, if already at hand.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -188,13 +188,10 @@ def solve(A, B, shift: float = 1e-9):
 
 def factorise(A):
     """Sparse LU of the heat system (−L + MH), symmetric positive definite where every component
-    is heated: ordered on A + Aᵀ, preferring diagonal pivots (SuperLU's symmetric mode; 20 % faster
-    than its default column ordering on the 13k-vertex meshes, the same solution to 1e-13; SuperLU
-    still exchanges rows where a diagonal pivot is zero), one column per panel (PanelSize 1: a
-    surface Laplacian's supernodes are narrow, and SuperLU's default panels of 10 columns cost
-    ~25 % more time there, for the same factors to 1e-12)."""
-    from scipy.sparse.linalg import splu
-
+    is heated: ordered on A + Aᵀ, preferring diagonal pivots (SuperLU's symmetric mode, faster than
+    its default column ordering for the same solution; SuperLU still exchanges rows where a
+    diagonal pivot is zero), one column per panel (a surface Laplacian's supernodes are narrow, so
+    SuperLU's wider default panels only cost time)."""
     return splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True, "PanelSize": 1})
 

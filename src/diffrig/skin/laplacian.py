@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.csgraph as csg
 
 
 def _corner_cotangents(v: np.ndarray, f: np.ndarray, eps: float) -> np.ndarray:
@@ -50,8 +51,6 @@ def mass_matrix(vertices, faces) -> sp.dia_matrix:
 
 def components(faces, n_vertices: int) -> np.ndarray:
     """Connected-component label of each vertex (through faces)."""
-    import scipy.sparse.csgraph as csg
-
     f = np.asarray(faces, dtype=np.int64)
     i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
     j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])

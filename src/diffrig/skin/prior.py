@@ -4,26 +4,27 @@ Bone heat (heat.py) puts the border between two joints' regions where the distan
 balance. Artists put it by convention: MakeHuman's gives the whole head to `Head` (heat leaves its lower
 part to the neck bones), each whole hand to `HandFinger1`, hardly anything to the collar bones. No
 deformation-quality objective recovers such conventions (the artist's weights stretch the posed mesh
-4-7× more than heat's; see fit.py), but one example of them is enough to learn a few numbers:
+more than heat's; see fit.py), but one example of them is enough to learn a few numbers:
 
     w_ij ∝ h_ij^p · exp(b_j)        (over the joints j with heat at vertex i)
 
-h the bone-heat weights, p the sharpness (one per skeleton), b_j the bias of joint j. A prior is
-learned from an example (a mesh, its skeleton and its artist's weights) by making linear-blend skinning
-with w match skinning with the example's weights over K random poses of the skeleton:
+h the bone-heat weights, p the sharpness (one per skeleton), b_j the bias of joint j (`blend`). A
+prior is learned from an example (a mesh, its skeleton and its artist's weights) by making
+linear-blend skinning with w match skinning with the example's weights over K random poses of the
+skeleton:
 
     loss(b, log p) = 100 · mean_k,i |Σ_j w_ij G_kj(v_i) − Σ_j g_ij G_kj(v_i)| / height + ε |b|²
 
-(`prior_loss`, minimised with optimistix's BFGS; the poses use seed 1, the benchmark's seed 0), and
-applied to new characters whose skeleton carries the same joint names. This is learning skinning from
-artist rigs (as RigNet does, Xu et al. 2020, "RigNet: Neural Rigging for Articulated Characters"),
-cut down to one number per joint so that a single example suffices and nothing is tied to its vertices.
+(`learn.prior_loss`, minimised with optimistix's BFGS by `learn.learn_prior`; the poses use seed 1,
+the benchmark's seed 0), and applied to new characters whose skeleton carries the same joint names.
+This is learning skinning from artist rigs (as RigNet does, Xu et al. 2020, "RigNet: Neural Rigging
+for Articulated Characters"), cut down to one number per joint so that a single example suffices and
+nothing is tied to its vertices.
 
 diffrig ships `mh_base`, learned on MakeHuman's base mesh with its CMU MotionBuilder rig
 (`examples/learn_skin_prior.py` rebuilds it); `skin(..., "fitted")` applies it to skeletons whose
-joints it all names (see `resolve`). It carries MakeHuman's conventions, not a law of anatomy: on
-CesiumMan's differently-minded artist the same kind of rule (sharper heat, rigid end bones) more than
-doubled the error (the analysis is in the README's Skinning section).
+joints it all names (see `resolve`). It carries MakeHuman's conventions, not a law of anatomy: other
+artists weight differently (the README's Skinning section compares them).
 """
 
 from __future__ import annotations
@@ -44,6 +45,19 @@ RIDGE = 1e-5  # ε: keeps the biases of joints the example never weights finite 
 def _key(name: str) -> str:
     """Joint names compare case- and separator-blind (LeftArm = left_arm = Left-Arm)."""
     return re.sub(r"[^0-9a-z]", "", name.lower())
+
+
+def blend(heat_w, biases, log_p) -> np.ndarray:
+    """(n, J) float32 weights w ∝ heat^p · exp(b) from bone-heat weights (n, J), over each row's
+    joints with heat > 0 (rows without heat stay 0); biases (J,), log_p one value or (J,)."""
+    h = np.asarray(heat_w, np.float64)
+    has = h > 0
+    logit = np.where(has, np.exp(log_p) * np.log(np.where(has, h, 1.0)) + np.asarray(biases, np.float64),
+                     -np.inf)
+    top = np.max(logit, axis=1, keepdims=True)
+    e = np.where(has, np.exp(logit - np.where(np.isfinite(top), top, 0.0)), 0.0)
+    s = e.sum(axis=1, keepdims=True)
+    return (e / np.where(s > 0, s, 1.0)).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -67,11 +81,7 @@ class SkinPrior:
 
     def apply(self, heat_w, names) -> np.ndarray:
         """The prior's weights (n, J) float32 from bone-heat weights (n, J) over joints `names`."""
-        import jax.numpy as jnp
-
-        w = _blend(jnp.asarray(self.bias_vector(names)), jnp.log(jnp.float32(self.sharpness)),
-                   jnp.asarray(heat_w, jnp.float32))
-        return np.asarray(w, np.float32)
+        return blend(heat_w, self.bias_vector(names), np.log(self.sharpness))
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "name": self.name, "sharpness": self.sharpness,
@@ -165,68 +175,3 @@ def resolve(prior, names) -> tuple[SkinPrior | None, str]:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
         raise ValueError(f"skin prior '{cand.name}' has no bias for joint(s) {', '.join(missing[:3])}{more}")
     return cand, f"prior '{cand.name}' asked for"
-
-
-def _blend(biases, log_p, heat):
-    """JAX: w ∝ heat^p · exp(b), over each row's joints with heat > 0 (rows without heat stay 0)."""
-    import jax
-    import jax.numpy as jnp
-
-    has = heat > 0
-    logit = jnp.where(has, jnp.exp(log_p) * jnp.log(jnp.where(has, heat, 1.0)) + biases[None], -1e9)
-    any_heat = has.any(axis=-1, keepdims=True)
-    w = jax.nn.softmax(jnp.where(any_heat, logit, 0.0), axis=-1)
-    return jnp.where(any_heat, w, 0.0)
-
-
-def prior_loss(y, args):
-    """The learning objective (module docstring). y: (biases (J,), log p); args: vertices (n, 3),
-    heat (n, J), transforms (k, J, 3, 4), target (k, n, 3) (the example's skinned vertices), height."""
-    import jax.numpy as jnp
-
-    biases, log_p = y
-    w = _blend(biases, log_p, args["heat"])
-    B = jnp.einsum("nj,kjab->knab", w, args["transforms"])  # each vertex's blended transform
-    x = jnp.einsum("knab,nb->kna", B[..., :3], args["vertices"]) + B[..., 3]
-    d = jnp.sqrt(jnp.sum((x - args["target"]) ** 2, axis=-1) + 1e-12)
-    return 100.0 * jnp.mean(d) / args["height"] + RIDGE * jnp.sum(biases ** 2)
-
-
-def learn_prior(mesh, skeleton, weights, *, name: str = "prior", poses: int = 12,
-                max_angle_deg: float = 40.0, seed: int = 1, max_steps: int = 500,
-                heat_w=None) -> SkinPrior:
-    """Learn a prior from an example: `mesh` (a `diffrig.Mesh`), its `skeleton` (input coordinates)
-    and the artist's `weights` (n_input_vertices, J) in the input file's vertex order, columns in the
-    skeleton's joint order. heat_w: the bone-heat weights on the welded mesh, if already at hand."""
-    import jax.numpy as jnp
-    import optimistix as optx
-
-    from . import skin
-    from .metrics import linear_blend, random_poses
-
-    W_in = np.asarray(weights, np.float64)
-    idx = np.asarray(mesh.input_to_vertex)
-    if W_in.shape != (len(idx), len(skeleton)):
-        raise ValueError(f"example weights have shape {W_in.shape}, expected ({len(idx)}, {len(skeleton)})")
-    G = np.zeros((len(mesh.vertices), len(skeleton)))  # welded vertices: mean of their input rows
-    np.add.at(G, idx[idx >= 0], W_in[idx >= 0])
-    G /= np.maximum(G.sum(axis=1, keepdims=True), 1e-12)
-    if heat_w is None:
-        heat_w = skin(mesh, skeleton, "heat").matrix
-    positions = mesh.from_input(skeleton.positions)
-    T = random_poses(skeleton.parents, positions, poses, max_angle_deg, seed)
-    v = np.asarray(mesh.vertices, np.float64)
-    height = float(np.ptp(v[:, 1]))
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    args = {"vertices": f32(v), "heat": f32(heat_w), "transforms": f32(T),
-            "target": f32(linear_blend(v, G, T)), "height": f32(height)}
-    y0 = (jnp.zeros(len(skeleton), jnp.float32), jnp.zeros((), jnp.float32))
-    solver = optx.BFGS(rtol=1e-6, atol=1e-7)
-    sol = optx.minimise(prior_loss, solver, y0, args, max_steps=max_steps, throw=False)
-    biases, log_p = sol.value
-    before, after = float(prior_loss(y0, args)), float(prior_loss(sol.value, args))
-    return SkinPrior(name, float(np.exp(log_p)),
-                     {n: round(float(b), 4) for n, b in zip(skeleton.names, np.asarray(biases))},
-                     {"vertices": int(len(v)), "poses": poses, "seed": seed, "max_angle_deg": max_angle_deg,
-                      "steps": int(sol.stats["num_steps"]),
-                      "loss_before_pct": round(before, 4), "loss_after_pct": round(after, 4)})

@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..motion.names import map_joints
+from ..skeleton import humanoid
+
 BASE = ("hips", "spine", "chest", "neck", "head", "clavicle", "shoulder", "elbow", "wrist", "hip", "knee",
         "ankle", "toe")
 ENDS = ("head_end", "hand_end", "toe_end")
@@ -30,9 +33,6 @@ def _role_of(template_name: str) -> str:
 def joint_roles(names, parents, positions) -> tuple[str, ...]:
     """The role (one of `ROLES`) of every joint of a tree at `positions` (+Y up, facing +Z: the
     mesh's normalised frame)."""
-    from ..motion.names import map_joints
-    from ..skeleton import humanoid
-
     parents = np.asarray(parents, np.int64)
     pos = np.asarray(positions, np.float64)
     offsets = pos - np.where(parents[:, None] >= 0, pos[np.maximum(parents, 0)], 0.0)
