@@ -8,7 +8,7 @@ import pytest
 
 from conftest import shared_file
 
-from diffrig.motion import ik, read_bvh, select_frames
+from diffrig.motion import analytic_ik, ik, read_bvh, select_frames
 from diffrig.motion.rotations import forward_kinematics_np
 from diffrig.motion.retarget import Target, correspondence, transfer
 
@@ -39,13 +39,13 @@ def test_two_bone_reaches_its_goals_and_keeps_bone_lengths(target, pose):
     # goals the leg can reach: the ankle moved by up to 10 % of the height, the toe kept beside it
     goal = x[:, leg[2]] + rng.uniform(-0.1, 0.1, (len(x), 3)) * target.height
     aim = goal + (x[:, leg[3]] - x[:, leg[2]]) + rng.uniform(-0.02, 0.02, (len(x), 3)) * target.height
-    D = ik.two_bone(x[:, leg], G[:, leg[:4]], goal, np.array([0.0, 0.0, -1.0]), aim, None)
+    D = analytic_ik.two_bone(x[:, leg], G[:, leg[:4]], goal, np.array([0.0, 0.0, -1.0]), aim, None)
     L2 = L.copy()
     for i, j in enumerate(leg[:4]):
         L2[:, j] = L2[:, j] @ D[:, i]
     y, _ = forward_kinematics_np(target.parents, target.offsets, L2, root)
     reach = np.linalg.norm(goal - x[:, leg[0]], axis=1)
-    length = ik.REACH * sum(np.linalg.norm(target.offsets[j]) for j in leg[1:3])
+    length = analytic_ik.REACH * sum(np.linalg.norm(target.offsets[j]) for j in leg[1:3])
     ok = reach < length
     assert ok.mean() > 0.8
     assert np.abs(y[ok, leg[2]] - goal[ok]).max() < 1e-6 * target.height
@@ -63,7 +63,7 @@ def test_two_bone_turns_the_toe_end_up_to_the_floor(target, pose):
     L, root, x, G = pose
     leg = _leg(target)
     floor = x[:, leg[4], 1].max() + 0.001 * target.height  # above the toe end in every frame
-    D = ik.two_bone(x[:, leg], G[:, leg[:4]], x[:, leg[2]], np.array([0.0, 0.0, -1.0]), x[:, leg[3]], floor)
+    D = analytic_ik.two_bone(x[:, leg], G[:, leg[:4]], x[:, leg[2]], np.array([0.0, 0.0, -1.0]), x[:, leg[3]], floor)
     L2 = L.copy()
     for i, j in enumerate(leg[:4]):
         L2[:, j] = L2[:, j] @ D[:, i]
@@ -116,8 +116,8 @@ def test_root_drop_is_smooth_and_enough():
     goals = np.zeros((F, 2, 3))
     goals[50:60, 0, 1] = -0.05  # a held foot 5 % too far below the hip for ten frames
     weights = np.ones((F, 2))
-    drop = ik.lower_root(hips, goals, [1.0 / ik.REACH, 1.0 / ik.REACH], weights, ft, 0.15)
+    drop = analytic_ik.lower_root(hips, goals, [1.0 / analytic_ik.REACH, 1.0 / analytic_ik.REACH], weights, ft, 0.15)
     assert (drop[50:60] >= 0.05 - 1e-12).all()
     assert np.abs(np.diff(drop)).max() < 0.5 * 0.05  # spread over the ramp, not a step
     assert drop[:30].max() == 0.0 and drop[-30:].max() == 0.0
-    assert ik.lower_root(hips, goals, [1.0, 1.0], np.zeros((F, 2)), ft, 0.15).max() == 0.0  # a free foot
+    assert analytic_ik.lower_root(hips, goals, [1.0, 1.0], np.zeros((F, 2)), ft, 0.15).max() == 0.0  # a free foot

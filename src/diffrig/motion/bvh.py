@@ -31,12 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..skeleton import children_of
 from .rotations import (AXES, euler_to_matrix, forward_kinematics_np, matrix_to_euler, matrix_to_quaternion,
                         quaternion_to_matrix, slerp)
 from .up_axis import UNIT_SCALES, detect_up_and_units, to_project_frame
 
-# Names that moved out of this module, still importable from here: rotation maths in `rotations`,
-# up-axis and units detection in `up_axis`.
+# also importable from here: rotation maths from `rotations`, up-axis and units detection from `up_axis`
 from .rotations import axis_rotation  # noqa: F401
 from .up_axis import (DETECTED_UNITS, TYPICAL_HEIGHT_M, UP_ROTATIONS, BodyParts, Detection,  # noqa: F401
                       body_parts)
@@ -145,8 +145,6 @@ class Motion:
 
     @property
     def children(self) -> list[list[int]]:
-        from ..skeleton import children_of
-
         return children_of(self.parents)
 
     def global_pose(self, frames=None):

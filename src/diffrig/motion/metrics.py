@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .contacts import planted
+
 LIMBS = (("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
          ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
          ("right_hip", "right_knee"), ("right_knee", "right_ankle"))
@@ -27,8 +29,6 @@ def sliding_beside_source(target_positions, target_joints, source_positions, sou
     mean horizontal speed (% of its own height per second) over the frame pairs where the SOURCE
     joint is planted (`contacts.planted`: low and slower than 5 % of height per second); nan where
     it never is."""
-    from .contacts import planted
-
     src = np.asarray(source_positions)
     mask = planted(src[:, list(source_joints)], frame_time, source_height)
     out = []

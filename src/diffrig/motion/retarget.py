@@ -15,10 +15,10 @@ Three steps, each usable alone:
 2. **Foot contacts** (`contacts`, see `contacts.py`): each source foot joint (ankle = heel, toe)
    has its own contacts: planted where it is near its lowest height and slower than 5 % of the
    actor's height per second (thresholds in seconds and heights, so any frame rate).
-3. **Inverse kinematics** (`solve_ik`, see `ik.py`): each foot joint's goal is its free path (the
-   source's ankle path relative to the hip, scaled by leg length; the toe keeps the foot's
-   transferred direction) pulled onto its anchor while planted, the hold fading in and out over
-   `contacts.RAMP_S`; a planted toe makes the heel pivot about it (heel-off). The root drops where
+3. **Inverse kinematics** (`solve_ik`, see `analytic_ik.py` and `ik.py`): each foot joint's goal
+   is its free path (the source's ankle path relative to the hip, scaled by leg length; the toe
+   keeps the foot's transferred direction) pulled onto its anchor while planted, the hold fading
+   in and out over `contacts.RAMP_S`; a planted toe makes the heel pivot about it (heel-off). The root drops where
    a held foot is out of reach; analytic two-bone IK puts ankles (and wrists, on their scaled
    source paths) on their goals and aims the toes, keeping toe ends above the floor; a batched
    Gauss–Newton polish in JAX solves the leg-frames the analytic pose leaves off their goals; what
@@ -32,11 +32,18 @@ to the bind pose (identity = bind pose), as diffrig's glTF writes them.
 from __future__ import annotations
 
 import os
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .rotations import rotation_between
+from ..skeleton import children_of, humanoid
+from . import analytic_ik
+from . import contacts as C
+from .bvh import Motion
+from .contacts import detect
+from .names import map_clip, map_joints
+from .rotations import forward_kinematics_np, matrix_to_quaternion, rotation_between
 
 FEET = ("left_ankle", "left_toe", "right_ankle", "right_toe")
 FLOOR_JOINTS = ("left_ankle", "left_toe", "left_toe_end", "right_ankle", "right_toe", "right_toe_end")
@@ -110,16 +117,13 @@ class Retargeted:
 
     def positions(self, target: Target) -> np.ndarray:
         """(F, J, 3) global joint positions (numpy forward kinematics)."""
-        from .rotations import forward_kinematics_np
-
         return forward_kinematics_np(self.parents, target.offsets, self.rotations, self.root)[0]
 
     def to_animation(self, upright=None):
         """A `diffrig.export.Animation` (quaternions x, y, z, w; times from 0). upright: the
         target's `Target.upright`; the tracks are then expressed in the character file's frame
         (each rotation conjugated, the root path rotated back)."""
-        from ..export import Animation
-        from .rotations import matrix_to_quaternion
+        from ..export import Animation  # pygltflib: not for the differentiable retargeting's users
 
         rot, root = self.rotations, self.root
         if upright is not None and not np.allclose(upright, np.eye(3)):
@@ -131,8 +135,6 @@ class Retargeted:
 
     def to_motion(self, target: Target):
         """A `Motion` on the target skeleton (for `write_bvh`), in target units."""
-        from .bvh import Motion
-
         J = len(self.names)
         channels = tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
                          if j == 0 else ("Zrotation", "Yrotation", "Xrotation") for j in range(J))
@@ -145,11 +147,7 @@ class Retargeted:
 # ----------------------------------------------------------------------------------------- mapping
 def correspondence(target: Target, motion, user_map=None) -> tuple[np.ndarray, dict]:
     """Per target joint, the source joint index (-1 for none), and the template-name maps."""
-    from .names import map_clip, map_joints
-
     src = map_clip(motion, user_map=user_map)
-    from ..skeleton import humanoid
-
     template = humanoid().names
     if set(template) <= set(target.names):
         tgt = {n: n for n in template}
@@ -169,8 +167,6 @@ _REST: dict = {}
 
 def _rest_of(motion) -> np.ndarray:
     """motion.rest_positions(), kept for the last clip asked (several steps need it)."""
-    import weakref
-
     ref = _REST.get("motion")
     if ref is None or ref() is not motion:
         _REST.update(motion=weakref.ref(motion), rest=motion.rest_positions())
@@ -189,8 +185,6 @@ def rest_offsets(target: Target, motion, src_of: np.ndarray) -> np.ndarray:
 
     Directions go from a joint to each of its mapped descendants that is the first mapped joint on
     its branch."""
-    from ..skeleton import children_of
-
     rest_s = _rest_of(motion)
     ch = children_of(target.parents)
     Q = np.broadcast_to(np.eye(3), (len(target.names), 3, 3)).copy()
@@ -324,8 +318,6 @@ def effector_goals(target: Target, motion, maps: dict, pose=None) -> np.ndarray:
 def contacts(motion, maps: dict, pose=None) -> np.ndarray:
     """(F, 4) whether each source foot joint of FEET is in contact (`contacts.detect`). pose:
     `motion.global_pose()` if known."""
-    from .contacts import detect
-
     pos, _ = pose or motion.global_pose()
     out = np.zeros((len(pos), len(FEET)), bool)
     have = [c for c, n in enumerate(FEET) if maps["source"][n] is not None]
@@ -348,10 +340,7 @@ def _chain_length(target: Target, names) -> float:
 def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: bool = False, pose=None):
     """Step 3: feet held at their contacts, hands and feet on their scaled source paths, all above
     the floor. Returns refined (L, root, info)."""
-    from . import contacts as C
-    from . import ik
-    from .rotations import forward_kinematics_np as fk
-
+    fk = forward_kinematics_np
     tgt, src = maps["target"], maps["source"]
     have = lambda n: n in tgt and src[n] is not None
     J = lambda n: target.names.index(tgt[n])
@@ -390,7 +379,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
                          length=_chain_length(target, (tgt[side + "hip"], tgt[side + "ankle"]))))
     info = {}
     if legs:  # lower the root where a leg cannot reach its goal
-        drop = ik.lower_root(np.stack([x[:, lg["joints"][0]] for lg in legs], 1),
+        drop = analytic_ik.lower_root(np.stack([x[:, lg["joints"][0]] for lg in legs], 1),
                              np.stack([lg["ga"] for lg in legs], 1), [lg["length"] for lg in legs],
                              np.stack([lg["w"] for lg in legs], 1), dt, C.RAMP_S)
         if in_place:
@@ -402,8 +391,8 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
         hip, knee, ankle, toe, end = lg["joints"]
         chain = [hip, knee, ankle] + ([toe] if lg["gt"] is not None else [])
         tip = lg["gt"] is not None and end is not None
-        D = ik.two_bone(x[:, chain + ([end] if tip else [])], G[:, chain], lg["ga"], np.array([0.0, 0.0, -1.0]),
-                        lg["gt"], clearance(end) + ik.FLOOR_MARGIN * target.height if tip else None)
+        D = analytic_ik.two_bone(x[:, chain + ([end] if tip else [])], G[:, chain], lg["ga"], np.array([0.0, 0.0, -1.0]),
+                        lg["gt"], clearance(end) + analytic_ik.FLOOR_MARGIN * target.height if tip else None)
         for i, j in enumerate(chain):
             L[:, j] = L[:, j] @ D[:, i]
     for side in ("left_", "right_"):
@@ -411,7 +400,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
         if not all(have(side + n) for n in ("shoulder", "elbow", "wrist")):
             continue
         sh, el, wr = J(side + "shoulder"), J(side + "elbow"), J(side + "wrist")
-        D = ik.two_bone(x[:, [sh, el, wr]], G[:, [sh, el, wr]], x[:, sh] + goals_eff[:, e],
+        D = analytic_ik.two_bone(x[:, [sh, el, wr]], G[:, [sh, el, wr]], x[:, sh] + goals_eff[:, e],
                         np.array([0.0, 0.0, 1.0]), None)
         for i, j in enumerate((sh, el)):
             L[:, j] = L[:, j] @ D[:, i]
@@ -432,14 +421,16 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
         xs = np.concatenate([x[:, list(lg["joints"])] for lg in full])
         miss = np.maximum(np.linalg.norm(xs[:, 2:4] - data["goal"], axis=2).max(axis=1),
                           (data["floor"] - xs[:, 2:5, 1]).max(axis=1))
-        rows = np.flatnonzero(miss > ik.POLISH_TOL * target.height)
+        rows = np.flatnonzero(miss > analytic_ik.POLISH_TOL * target.height)
         info["polished"] = int(len(rows))
         if len(rows):
+            from . import ik  # JAX: imported only when a leg-frame needs the polish
+
             y = np.zeros((len(xs), 4, 3))
             y[rows] = ik.polish_legs({k: v[rows] for k, v in data.items()}, target.height)
             F = len(x)
             for n, lg in enumerate(full):
-                R = ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
+                R = analytic_ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
                 for i, j in enumerate(lg["joints"][:4]):
                     L[:, j] = L[:, j] @ R[:, i]
     # what is still under the floor (a leg the clip does not map, a foot out of reach) lifts the root
@@ -447,7 +438,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
     if floor_joints:
         x, _ = fk(target.parents, target.offsets, L, root)
         deficit = (target.floor - x[:, floor_joints, 1]).max(axis=1)
-        lift = ik.envelope(np.where(deficit > 0, deficit + 1e-4 * target.height, 0.0), dt, C.RAMP_S)
+        lift = analytic_ik.envelope(np.where(deficit > 0, deficit + 1e-4 * target.height, 0.0), dt, C.RAMP_S)
         root[:, 1] += lift
         info["root_lift_max"] = float(lift.max() / target.height)
     info["ik"] = "two-bone + gauss-newton" if full else "two-bone"
