@@ -8,6 +8,7 @@ a limb at a joint.
 from __future__ import annotations
 
 import atexit
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,8 @@ INSIDE_MARGIN = 0.3  # |w - 1/2| under which SurfaceQueries.inside re-evaluates 
 class SurfaceQueries:
     """Inside and distance queries against one triangle mesh, through libigl's fast-winding-number
     BVH (Barill et al. 2018) and AABB tree, each built once on first use and reused: a rig asks
-    ~10 such queries of the same mesh, and building the trees was ~0.2 s of a 13k-vertex rig."""
+    several such queries of the same mesh. libigl (which loads scipy) is imported by the queries:
+    the solver process and `diffrig animate` import this module and need neither."""
 
     def __init__(self, vertices, faces):
         self.v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -40,9 +42,9 @@ class SurfaceQueries:
     def inside(self, points) -> np.ndarray:
         """Whether each point is inside: winding number > 1/2 at the default accuracy (β = 2).
 
-        A quick pass at β = 1 (about 4× faster) settles every point it puts farther than
-        INSIDE_MARGIN from 1/2; only the others are evaluated at β = 2. On the shared meshes the two
-        passes differ by at most 0.2, and the result is β = 2's at every grid point tried."""
+        A quick pass at β = 1 (cheaper and coarser) settles every point it puts farther than
+        INSIDE_MARGIN from 1/2, which is more than the two passes ever differ by; only the others are
+        evaluated at β = 2."""
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         w = self.winding_number(p, 1.0)
         unsure = np.flatnonzero(np.abs(w - 0.5) < INSIDE_MARGIN)
@@ -68,10 +70,7 @@ def surface_queries(vertices, faces) -> SurfaceQueries:
     """The `SurfaceQueries` of this mesh, shared by every stage that asks (a few recent meshes kept).
 
     Read-only arrays that own their data (a `Mesh`'s) are known by their identity (the cache holds
-    them, so the identity stays theirs); other arrays by a hash of their contents (0.5 ms a call on a
-    13k-vertex mesh, which a rig asks ~8 times)."""
-    import hashlib
-
+    them, so the identity stays theirs); other arrays by a hash of their contents."""
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     frozen = lambda a: a.flags.owndata and not a.flags.writeable
@@ -114,7 +113,7 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
     Each crossed triangle gives one segment, oriented by the triangle's normal (so that the loops of a
     closed, outward-facing surface all turn the same way); segments sharing a crossed edge belong to
     the same loop."""
-    import scipy.sparse as sp
+    import scipy.sparse as sp  # here, not at the top, as libigl (see SurfaceQueries)
     from scipy.sparse.csgraph import connected_components
 
     v = np.asarray(vertices, np.float64)
@@ -124,7 +123,7 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
     s = (v - np.asarray(point, np.float64)) @ n
     side = s > 0
     sf = side[f]
-    crossed = (sf[:, 0] != sf[:, 1]) | (sf[:, 0] != sf[:, 2])  # corners on both sides (9× faster
+    crossed = (sf[:, 0] != sf[:, 1]) | (sf[:, 0] != sf[:, 2])  # corners on both sides (cheaper
     # than any & ~all along the rows)
     fc = f[crossed]
     if not len(fc):

@@ -13,14 +13,16 @@ detects it and `geometry` holds the surface queries and plane sections the later
 from __future__ import annotations
 
 import os
+import re
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .orientation import Orientation, detect_orientation, orientation_rotation
 
-# Names that moved out of this module, still importable from here: the orientation test in
-# `orientation`, the surface queries and plane sections in `geometry`.
+# also importable from here: the orientation test from `orientation`, the surface queries and plane
+# sections from `geometry`
 from .geometry import (INSIDE_MARGIN, Section, SurfaceQueries, clear_surface_queries,  # noqa: F401
                        enclosing_section, plane_sections, surface_queries)
 from .orientation import (HEAD_DOUBT, LYING_RATIO, MIRROR_SURE, TOE_SURE, UP_SURE, settle_head,  # noqa: F401
@@ -115,9 +117,7 @@ def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
     (the triangles, then each quad's 0-1-2 halves, then its 2-3-0 halves, then fans of larger
     polygons), so the two give the same mesh (trimesh skips `v` and `f` followed by a tab, which this
     reader reads, as OBJ allows); other statements (vt, vn, groups, materials) are
-    ignored. Reading an OBJ this way spares the command line trimesh's import, 0.1-0.15 s."""
-    import re
-
+    ignored. Reading an OBJ this way spares the command line trimesh's import."""
     with open(path, "rb") as fh:
         raw = fh.read()
     try:
@@ -135,7 +135,7 @@ def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
         elif line[:1] in (" ", "\t") or line.endswith("\\") or head in ("cs", "cu", "su"):
             return None
     # one token list per face line: whitespace runs made single spaces (single spaces left alone,
-    # 5× faster than substituting them too), texture / normal indices cut
+    # far cheaper than substituting them too), texture / normal indices cut
     body = re.sub(r"/\S*", "", re.sub(r"\t[ \t]*| [ \t]+", " ", "\n".join(ln.strip() for ln in faces)))
     v, idx = _parse_numbers(" ".join(verts), np.float64), _parse_numbers(body, np.int64)
     if idx is None:
@@ -165,8 +165,6 @@ def read_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
 
 def _parse_numbers(text: str, dtype) -> np.ndarray | None:
     """The whitespace-separated numbers in text, or None where something else is in it."""
-    import warnings
-
     with warnings.catch_warnings():  # older numpy warns, newer raises, where text does not parse
         warnings.simplefilter("error")
         try:
@@ -186,7 +184,7 @@ def read_arrays(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_with_trimesh(path: str) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
+    import trimesh  # only for the files read_obj leaves to it
 
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
@@ -205,7 +203,7 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For an (n, k) integer array, `np.unique(a, axis=0, return_index=True, return_inverse=True)`
     without the unique rows: each distinct row's first index (rows in lexicographic order) and each
     row's group. Rows are packed into one int64 key where their ranges allow, which keeps the order
-    and is 5-10× faster than unique over rows."""
+    and is much faster than unique over rows."""
     if not len(a):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     lo = a.min(0)
@@ -223,7 +221,7 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def sorted_rows(a: np.ndarray) -> np.ndarray:
     """`np.sort(a, axis=1)` for an integer array of 2 or 3 columns, through elementwise minima and
-    maxima (numpy sorts short rows one call at a time: 10× slower on a mesh's faces or edges)."""
+    maxima (numpy sorts short rows one call at a time, slowly for a mesh's many faces or edges)."""
     c = [a[:, k] for k in range(a.shape[1])]
     if len(c) == 2:
         return np.stack([np.minimum(*c), np.maximum(*c)], axis=1)
@@ -273,7 +271,7 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 def edge_topology(faces: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
     """(boundary edges, non-manifold edges, connected components) of a triangle mesh."""
-    import scipy.sparse as sp
+    import scipy.sparse as sp  # where used: `diffrig animate` imports this module and needs no scipy
     from scipy.sparse.csgraph import connected_components
 
     e = sorted_rows(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2))
