@@ -426,18 +426,5 @@ def write_glb(path, vertices, faces, names, parents, positions, joints, weights,
     return str(path)
 
 
-# Names that moved to `gltf_read` (reading, adding clips, validating), still reachable from here; looked
-# up on first use, as `gltf_read` imports this module.
-_MOVED = ("read_glb", "add_animations", "validate", "VALIDATOR_SCRIPT")
-
-
-def __getattr__(name):
-    if name in _MOVED:
-        from . import gltf_read
-
-        return getattr(gltf_read, name)
-    raise AttributeError(f"module '{__name__}' has no attribute '{name}'")
-
-
-__all__ = ["Animation", "write_glb", "read_glb", "add_animations", "validate", "encode_glb",
-           "vertex_normals", "normalized_influences", "quaternion_keys", "GENERATOR", "VALIDATOR_SCRIPT"]
+__all__ = ["Animation", "write_glb", "encode_glb", "vertex_normals", "normalized_influences", "quaternion_keys",
+           "GENERATOR"]

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 
+from ..motion.rotations import quaternion_to_matrix
 from .gltf import GENERATOR, Animation, write_glb
 
 VALIDATOR_SCRIPT = Path(__file__).resolve().parents[3] / "viewer" / "scripts" / "validate-gltf.mjs"
@@ -62,8 +63,6 @@ def _read_accessor(doc: gl.GLTF2, index: int, buffers: dict) -> np.ndarray:
 
 def _local_matrix(node: gl.Node) -> np.ndarray:
     """A node's local 4×4 matrix: its `matrix` (column-major) or T · R · S ("Transformations")."""
-    from ..motion.rotations import quaternion_to_matrix  # here, so that importing the export skips motion
-
     if node.matrix is not None:
         return np.asarray(node.matrix, dtype=np.float64).reshape(4, 4).T
     m = np.eye(4)
