@@ -10,6 +10,7 @@ Stages (one module or package each, data flows down): mesh → discretize → em
 motion → export; `pipeline` chains them.
 """
 
+import importlib
 from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
@@ -37,8 +38,6 @@ def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'diffrig' has no attribute '{name}'")
-    import importlib
-
     value = getattr(importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value
     return value

@@ -1,7 +1,9 @@
 """Command line: `diffrig rig MESH -o OUTDIR`, `diffrig skin MESH --skeleton RIG -o OUTDIR`.
 
-Heavy modules (jax, optimistix, trimesh, igl, scipy) are imported only once a command runs, so
-`--help` and bad input answer fast. User mistakes get one line on stderr and exit code 2.
+This is where the command line's start is arranged: each command imports the library (numpy, scipy,
+trimesh, JAX...) only once it runs, so `--help` and bad input answer fast, and `diffrig rig` starts
+its solver process (`prewarm`, standard library only) before it imports numpy. User mistakes get one
+line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -179,7 +181,7 @@ def cmd_rig(args) -> int:
     # and embeds (see prewarm); while the child solves, this one imports what skinning and export need
     solver = None
     if not args.no_refine:
-        from .prewarm import solver_process
+        from .prewarm import solver_process  # subprocess, pickle: not for every command
 
         solver = solver_process(meanwhile=("diffrig.skin", "diffrig.export"))
     with solver or contextlib.nullcontext():
@@ -189,17 +191,12 @@ def cmd_rig(args) -> int:
 def _rig_with(args, solver) -> int:
     from .mesh import MeshError
     from .pipeline import RigError, load_skeleton, rig
+    from .skeleton import humanoid
 
-    template = None
-    if args.template:
-        try:
-            template = load_skeleton(args.template)
-        except ValueError as exc:
-            return _fail(str(exc))
-    if template is None:
-        from .skeleton import humanoid
-
-        template = humanoid()
+    try:
+        template = load_skeleton(args.template) if args.template else humanoid()
+    except ValueError as exc:
+        return _fail(str(exc))
     prior, problem = _prior_argument(args, template.names)
     if problem:
         return _fail(problem)

@@ -26,7 +26,7 @@ run a task) stay small and `diffrig --help` stays fast.
 
 from __future__ import annotations
 
-# Every name the single module had, re-exported from the module that now defines it.
+# the package's names, from the modules that define them
 from .. import __version__
 from .child import classify
 from .cluster import ALLOWED_FAILURES, DASK_CONFIG, execute, local_cluster, parse_memory, remote_client

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-# Every name the single module had, re-exported from the module that now defines it.
+# the package's names, from the modules that define them
 from .app import MODEL_FILES, AppHandler, AppServer, is_loopback, serve
 from .assets import ViewerError, check_viewer_assets, default_viewer_dir
 from .jobs import MAX_PENDING, RIG_STEPS, App, Job

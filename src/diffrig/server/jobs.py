@@ -1,8 +1,8 @@
 """The local app's state (`App`): the work folder, its rigged models, and the background jobs (`Job`)
 that rig an uploaded mesh or retarget an uploaded clip, run one at a time by a worker thread.
 
-The pipeline (jax) is imported by the jobs that use it, so that `diffrig view` and the server's start
-do not load it.
+The pipeline (numpy, scipy, JAX) is imported by the jobs that use it, so that `diffrig view` and the
+server's start do not load it.
 """
 
 from __future__ import annotations
