@@ -36,8 +36,12 @@ def test_multipart_solid_joins_its_parts():
     so the sphere graph is one piece (it was six, and the legs were lost)."""
     m = diffrig.load_mesh(shared_file(MULTIPART))
     assert m.report.n_components > 10
-    outer = disc_mod.outer_faces(np.asarray(m.vertices), np.asarray(m.faces), 0.9 / 128)
-    assert 0 < len(outer) < len(m.faces)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    sv, sf = disc_mod.outer_shell(v, f, 0.9 / 128)
+    def area(v, f):
+        return np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+
+    assert 0.3 * area(v, f) < area(sv, sf) < 0.95 * area(v, f)  # the faces inside the solid dropped
     d = disc_mod.discretize(m.vertices, m.faces)
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
@@ -95,6 +99,7 @@ def test_box_fit_puts_the_template_on_the_mesh():
     ("meshes/nonhumanoid/m2m_fox/m2m_fox.obj", "separate supports"),
     ("meshes/nonhumanoid/q_chair/q_chair.obj", "separate supports"),
     ("meshes/robot/q_cyberpunk_enemy_2legs/q_cyberpunk_enemy_2legs.obj", "no legs reach the ground"),
+    ("meshes/robot/q_mech_finn_frog/q_mech_finn_frog.obj", "no arms were found"),
 ])
 def test_non_humanoids_are_refused_saying_what_was_expected(relative, why):
     with pytest.raises(RigError) as info:
@@ -146,10 +151,7 @@ def _landmarks(r):
 
 
 @pytest.mark.parametrize("augment", [
-    "scale", "holes",
-    pytest.param("remesh", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured shortfall: remeshed, the search places the chest on another sphere, 6 % of "
-        "the height away"))),
+    "scale", "holes", "remesh",
 ])
 def test_augmented_character_rigs_like_the_original(augment):
     """The same character scaled by 1000, remeshed (each triangle split in four) or with 2 % of

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import SurfaceQueries, surface_queries
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -122,7 +124,6 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     with an inside point (its nearest inside point is the cell's diagonal), so trilinear reads of
     the first grid are exact wherever a cell has an inside corner; in the other cells every corner
     reads ≤ 0 in both grids."""
-    from .geometry import surface_queries
     from .mesh import edge_topology
 
     lo, hi = vertices.min(0), vertices.max(0)
@@ -134,8 +135,9 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     inside = inside_mask(v, f, origin, h, shape)
     exact = np.flatnonzero(dilate(inside, 2))
     pts = grid_points(exact, origin, h, shape)
-    shell = f if edge_topology(f, len(v))[2] < 2 else outer_faces(v, f, h)
-    d2, _, closest = surface_queries(v, shell).squared_distance(pts)
+    sv, sf = (v, f) if edge_topology(f, len(v))[2] < 2 else outer_shell(v, f, h)
+    shell = surface_queries(v, f) if sf is f else SurfaceQueries(sv, sf)  # a shell is used once
+    d2, _, closest = shell.squared_distance(pts)
     dist = np.sqrt(np.maximum(d2, 0))
     depth = np.full(inside.size, np.float32(FAR_PLACEHOLDER * h))
     sign = np.where(inside.ravel()[exact], 1.0, -1.0)
@@ -192,23 +194,55 @@ def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
     return origin + h * np.stack(np.unravel_index(flat, shape), axis=-1)
 
 
-def outer_faces(v: np.ndarray, f: np.ndarray, h: float) -> np.ndarray:
-    """The faces of a multi-part mesh that bound its solid: those with the outside on one side.
+SHELL_EDGE = 0.35  # × h: crossing faces are split until their edges are this short
+# barycentric test points: the centroid and three points towards the corners (where the four
+# halves' centroids lie, so a face and its midpoint subdivision are tested alike)
+SHELL_SAMPLES = np.array([[2, 2, 2], [4, 1, 1], [1, 4, 1], [1, 1, 4]], float) / 6.0
+
+
+def _outer_points(queries, points, normals, h: float) -> np.ndarray:
+    """Whether each surface point has the outside on one side: not inside both a third of the grid
+    spacing along its normal and against it (libigl's quick winding number, β = 1)."""
+    step = (h / 3.0) * normals
+    return ~((queries.winding_number(points + step, 1.0) > 0.5)
+             & (queries.winding_number(points - step, 1.0) > 0.5))
+
+
+def _unit_normals(tri: np.ndarray) -> np.ndarray:
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def outer_shell(v: np.ndarray, f: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary of a multi-part mesh's solid: its faces (or pieces of them) with the outside on
+    one side, as (vertices, faces).
 
     A part pushed into another (a leg inside its trouser, eyes in the head, a hand in a glove) has
     faces with the inside on both sides; distances measured to them would cut the solid into
-    pieces that the sphere graph cannot join. Each face is tested at its centroid, a third of the
-    grid spacing along its normal on either side (generalised winding number > 1/2)."""
-    from .geometry import surface_queries
-
+    pieces that the sphere graph cannot join. Each face is tested at four points (`_outer_points`);
+    a face whose points disagree crosses another part and is split in four until its edges are
+    shorter than SHELL_EDGE × h, so the shell is much the same for any tessellation of the surface."""
+    queries = surface_queries(v, f)
     tri = v[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-    c = tri.mean(axis=1)
-    step = (h / 3.0) * n
-    inside = surface_queries(v, f).inside(np.concatenate([c + step, c - step]))
-    keep = ~(inside[: len(f)] & inside[len(f):])
-    return np.ascontiguousarray(f[keep]) if keep.sum() >= 4 else f
+    kept = []
+    for level in range(8):
+        pts = np.einsum("sk,mkd->msd", SHELL_SAMPLES, tri)  # (m, 4 samples, 3)
+        normals = np.repeat(_unit_normals(tri), 4, axis=0)
+        votes = _outer_points(queries, pts.reshape(-1, 3), normals, h).reshape(-1, 4).sum(1)
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1)
+        small = (longest <= SHELL_EDGE * h) | (level == 7)
+        kept.append(tri[(votes == 4) | (small & (votes >= 2))])
+        tri = tri[(votes > 0) & (votes < 4) & ~small]
+        if not len(tri):
+            break
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        quarters = ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))
+        tri = np.concatenate([np.stack(q, 1) for q in quarters])
+    shell = np.concatenate(kept)
+    if len(shell) < 4:
+        return v, f
+    return shell.reshape(-1, 3), np.arange(3 * len(shell)).reshape(-1, 3)
 
 
 def surface_voxels(v: np.ndarray, f: np.ndarray, origin, h: float, shape) -> np.ndarray:
@@ -255,8 +289,6 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
     as this did before, changed no grid point's label on the shared meshes and evaluated 2.3× more
     points.)"""
     import scipy.ndimage as ndi
-
-    from .geometry import surface_queries
 
     winding = lambda flat: surface_queries(v, f).inside(grid_points(flat, origin, h, shape))
     near = surface_voxels(v, f, origin, h, shape)

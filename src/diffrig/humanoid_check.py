@@ -6,10 +6,11 @@ tuning sources of ../shared/data (benchmarks/corpus.py) and set well clear of ev
 - supports: separate pieces of the solid in the lowest slab (two feet, or one hem; a chair or a
   quadruped stands on four);
 - length: extent front to back against height (a quadruped is longer than tall);
-- arms: how far the embedded hands reach sideways from the chest (an armless walker has none to
-  reach with), refused only where the mesh shows none either (its upper half no wider than its
-  lower half: arms too thin to embed still widen it). Only for templates with the default arm
-  joints: a custom template without arms (legs only) is not asked for them;
+- arms: how far the embedded hands reach sideways from the chest, against the height and against
+  the feet's spread (an armless walker has none to reach with), refused only where the mesh shows
+  none either (its upper half no wider than its lower half: arms too thin to embed still widen it).
+  Only for templates with the default arm joints: a custom template without arms (legs only) is
+  not asked for them;
 - legs: the embedded toe tips' height above the floor (a walker whose legs stand apart from its
   body has its toes put inside the body, far above the ground); with the default arm joints only;
 - a head, where no embedding was found: the top of the mesh narrower than its widest part (a box
@@ -28,6 +29,8 @@ MAX_SUPPORTS = 2  # tuning humanoids: 2 (feet) or 1 (a hem); the tuning quadrupe
 MAX_LENGTH = 1.2  # depth / height; tuning humanoids ≤ 0.50, the tuning quadruped 2.1
 MIN_REACH = 0.08  # hand's sideways reach / height; tuning humanoids ≥ 0.20 (0.4× that)
 MIN_HAND_TOE = 0.2  # hand tip to toe tip / height; tuning humanoids ≥ 0.4 (hands above the hips)
+MIN_HAND_SPAN = 0.6  # hand tip's sideways reach / the farther toe tip's; tuning humanoids ≥ 1.68,
+# the tuning quadruped 0.25 (a walker's "hands" put on its body between wide-set legs)
 MIN_SPREAD = 1.2  # upper half's width / lower half's, below which a mesh shows no arms; tuning
 # humanoids with their arms out ≥ 1.8 (with them down, their hands reach ≥ 0.20 anyway)
 MAX_TOE_HEIGHT = 0.3  # the lower toe tip's height above the floor / height; tuning humanoids ≤ 0.01,
@@ -55,17 +58,20 @@ def supports(inside: np.ndarray) -> int:
 
 def arm_score(names, positions: np.ndarray, height: float) -> float | None:
     """How well the embedded hands stand for arms: the smallest, over both sides, of the hand tip's
-    sideways distance from the chest ÷ (MIN_REACH × height) and its distance from the toe tip of
-    its side ÷ (MIN_HAND_TOE × height) (a hand put on a leg is no arm); below 1, no arms were
-    found. None without the default template's arm and leg joints."""
+    sideways distance from the chest ÷ (MIN_REACH × height) and ÷ (MIN_HAND_SPAN × the farther toe
+    tip's), and its distance from the toe tip of its side ÷ (MIN_HAND_TOE × height) (a hand put on
+    a leg, or inside the span of the legs, is no arm); below 1, no arms were found. None without
+    the default template's arm and leg joints."""
     need = ("chest", "left_hand_end", "right_hand_end", "left_toe_end", "right_toe_end")
     if not all(n in names for n in need):
         return None
     p = {n: positions[list(names).index(n)] for n in need}
+    toes = max(abs(p[f"{s}_toe_end"][0] - p["chest"][0]) for s in ("left", "right"))
     scores = []
     for side in ("left", "right"):
         hand = p[f"{side}_hand_end"]
-        scores.append(min(abs(hand[0] - p["chest"][0]) / (MIN_REACH * height),
+        reach = abs(hand[0] - p["chest"][0])
+        scores.append(min(reach / (MIN_REACH * height), reach / max(MIN_HAND_SPAN * toes, 1e-12),
                           np.linalg.norm(hand - p[f"{side}_toe_end"]) / (MIN_HAND_TOE * height)))
     return float(min(scores))
 
