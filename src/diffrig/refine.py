@@ -147,7 +147,7 @@ def build_arrays(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertic
                  faces: np.ndarray):
     """`build`'s (RefineParams, RefineData) as numpy arrays (float32 / int32), without importing JAX,
     and with the fields on the grid's own shape (`padded` makes them a cube)."""
-    import scipy.ndimage as ndi  # not at the top: the solver process imports this module, without scipy
+    import scipy.ndimage as ndi  # here: the solver process imports this module and needs no scipy
 
     g = disc.grid
     medial_mask = np.zeros(g.depth.shape, bool)
