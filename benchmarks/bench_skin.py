@@ -317,6 +317,7 @@ def convention_examples(chars) -> dict:
     `chars`, from bone heat on its ground-truth skeleton and its artist's weights."""
     from diffrig import skin as S
     from diffrig.skin import conventions as C
+    from diffrig.skin import learn as L
 
     out = {}
     for c in chars:
@@ -324,15 +325,15 @@ def convention_examples(chars) -> dict:
         p = m.from_input(sk.positions)
         roles = C.roles_of(sk, p)
         heat = S.skin(m, sk, "heat").matrix
-        out[c.name] = (C.example(m.vertices, heat, sk.parents, p, G[first_input(m)], roles), c.source, roles, heat)
+        out[c.name] = (L.example(m.vertices, heat, sk.parents, p, G[first_input(m)], roles), c.source, roles, heat)
     return out
 
 
 def learn_from(examples: dict, names, ridge: float, role_sharpness: bool, info: dict | None = None):
-    from diffrig.skin import conventions as C
+    from diffrig.skin import learn as L
 
-    ex = C.shared_by_source([examples[n][0] for n in names], [examples[n][1] for n in names])
-    return C.learn_conventions(ex, ridge=ridge, role_sharpness=role_sharpness,
+    ex = L.shared_by_source([examples[n][0] for n in names], [examples[n][1] for n in names])
+    return L.learn_conventions(ex, ridge=ridge, role_sharpness=role_sharpness,
                                source={"sources": sorted({examples[n][1] for n in names}),
                                        "ridge": ridge, "role_sharpness": role_sharpness, **(info or {})})
 

@@ -59,7 +59,8 @@ def main(argv=None) -> int:
             print(f"learn_skin_prior: {p}: no such file", file=sys.stderr)
             return 2
     from diffrig.skin import skin
-    from diffrig.skin.prior import learn_prior, load_prior
+    from diffrig.skin.learn import learn_prior
+    from diffrig.skin.prior import load_prior
 
     mesh, sk, W = example(args.mesh, args.rig)
     prior = learn_prior(mesh, sk, W, name=args.name or Path(args.mesh).stem)
