@@ -144,7 +144,7 @@ def test_refined_joints_are_a_minimum_of_the_energy(refined, small_problem):
     assert refined.energy_before == pytest.approx(e0, rel=1e-5)
     assert refined.energy_after == pytest.approx(e1, rel=1e-5)
     assert np.isfinite(g0).all() and np.linalg.norm(g0) > 0
-    assert ratio < GRAD_AT_MINIMUM
+    assert ratio < GRAD_AT_MINIMUM, f"the gradient left at the returned joints is {ratio:.2e} of the start's"
     down = -g1 / np.linalg.norm(g1)
     for h in DESCENT_STEPS:
         assert float(energy(y1 + h * down)) >= e1, f"a step of {h} down the gradient lowers the energy"

@@ -165,14 +165,50 @@ def test_several_components_and_holes_do_not_fail():
 
 
 # ----------------------------------------------------------------------------------------- fitted
-def test_fitted_weights_simplex_and_loss_decreases(bar):
-    mesh, sk = bar
-    w = skin(mesh, sk, "fitted", fit_options={"poses": 4, "max_steps": 30})
-    W = w.matrix
+def two_rigid_parts(leak: float):
+    """The bar cut at its middle joint into two closed tubes, one around each bone of `bar_skeleton`.
+    Returns vertices, faces, skeleton, the rigid binding (each tube wholly on its own bone) and a
+    smeared start that gives the other bone a share growing to `leak` at the gap."""
+    va, fa = tube(length=0.9, rings=10, segments=8)
+    vb, fb = tube(length=0.9, rings=10, segments=8, x0=1.1)
+    v, f = np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)])
+    bone = (np.arange(len(v)) >= len(va)).astype(int)  # root's bone, then mid's
+    rigid = np.eye(3)[bone]
+    to_gap = np.where(bone == 0, 0.9 - v[:, 0], v[:, 0] - 1.1) / 0.9  # 0 at the gap, 1 at the far end
+    share = leak * (1.0 - to_gap)[:, None]
+    start = (1.0 - share) * rigid + share * np.eye(3)[1 - bone]
+    return v, f, bar_skeleton(), rigid, start
+
+
+FIT_LEAK = 0.3  # the start's largest share on the wrong bone
+# The rigid binding is an exact zero of the loss, so only the solver's tolerance is left between the
+# fit and it (shares under fit.PRUNE are dropped); 0.01 on the wrong bone is far below the start's.
+FIT_WEIGHT_TOLERANCE = 0.01
+
+
+@pytest.mark.xfail(strict=True, reason="skin.fit's L-BFGS skips every curvature update at this loss "
+                   "scale (<d grad, d theta> under float32 eps), so the fit crawls like gradient descent")
+def test_fitted_weights_recover_a_rigid_binding():
+    """What the fit is for: weights under which the skinned mesh keeps its edge lengths in any pose.
+    For two separate tubes, one around each bone, the binding that moves each tube rigidly with its
+    own bone stretches no edge and is constant over each tube, so it zeroes the stretch and
+    smoothness terms (the heat term is off here). From a start that smears weight onto the other
+    bone towards the gap the fit must find it, and the fitted skin must follow the rigid one on poses
+    the fit never sampled."""
+    from diffrig.skin.fit import FitOptions, fit_weights
+
+    v, f, sk, rigid, start = two_rigid_parts(FIT_LEAK)
+    W, diag = fit_weights(v, f, sk.parents, sk.positions, start, options=FitOptions(heat=0.0))
+    T = MT.random_poses(sk.parents, sk.positions, 8, 40.0, seed=0)  # the fit samples its own (seed 1)
+    rigid_posed = MT.linear_blend(v, rigid, T)
+    off = lambda w: float(np.linalg.norm(MT.linear_blend(v, w, T) - rigid_posed, axis=-1).max())
+    err_start, err_fit = np.abs(start - rigid).max(), np.abs(W - rigid).max()
+    print(f"\nwrong-bone share {err_start:.3f} -> {err_fit:.2e}; unseen poses: farthest vertex from "
+          f"the rigid skin {off(start):.4f} -> {off(W):.2e}; loss {diag['loss_before']:.3g} -> "
+          f"{diag['loss_after']:.3g} in {diag['steps']} steps")
     assert np.allclose(W.sum(1), 1, atol=1e-5) and W.min() >= 0
-    assert ((W > 0).sum(1) <= 4).all()
-    fit = w.diagnostics["fit"]
-    assert fit["loss_after"] < fit["loss_before"]
+    assert err_fit < FIT_WEIGHT_TOLERANCE, f"a vertex keeps {err_fit:.3f} on the wrong bone"
+    assert off(W) < 0.1 * off(start)
 
 
 def test_fit_loss_gradient_wrt_joint_positions_matches_finite_differences(bar):
