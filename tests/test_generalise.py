@@ -264,28 +264,66 @@ def test_forearms_split_apart_are_found():
 
 
 @pytest.mark.parametrize("relative", [T_POSE, "meshes/cesium/CesiumMan.obj", MULTIPART])
-@pytest.mark.parametrize("degrees", [10.0, -7.0])
-def test_character_leaning_to_its_side_rigs_like_the_upright_one(relative, degrees):
-    """Augmentation 'small tilts': the character rolled about the forward axis. It is levelled by
-    its mirror plane, rigged, and the joints come back in the file's (tilted) frame, within 3 % of
-    the height of the upright rig's joints tilted the same way."""
+@pytest.mark.parametrize("axis,degrees", [(2, 10.0), (2, -7.0), (0, 10.0), (0, -10.0)])
+def test_character_leaning_rigs_like_the_upright_one(relative, axis, degrees):
+    """Augmentation 'small tilts': the character rolled about the forward axis (Z) or pitched
+    forward or back about X. It is levelled (by its mirror plane, by its floor), rigged, and the
+    joints come back in the file's (tilted) frame, within 3 % of the height of the upright rig's
+    joints tilted the same way."""
     from diffrig.mesh import mesh_from_arrays, read_arrays
+    from diffrig.motion.rotations import axis_rotation
 
     v, f = read_arrays(str(shared_file(relative)))
     base = diffrig.rig(mesh_from_arrays(v, f, path="upright.obj"), skin=None)
-    t = np.radians(degrees)
-    turn = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1.0]])
+    turn = axis_rotation(axis, np.radians(degrees))
     centre = v.mean(axis=0)
     r = diffrig.rig(mesh_from_arrays((v - centre) @ turn.T + centre, f, path="tilted.obj"), skin=None)
     expected = (base.positions - centre) @ turn.T + centre
     gap = np.linalg.norm(r.positions - expected, axis=1) / base.mesh.height
     assert gap.max() < 0.03, dict(zip(r.skeleton.names, gap.round(3)))
-    assert any("levelled" in x for x in r.diagnostics["mesh"]["repairs"])
+    cue = "mirror plane" if axis == 2 else "floor"
+    assert any("levelled" in x and cue in x for x in r.diagnostics["mesh"]["repairs"])
 
 
 def test_upright_characters_are_not_levelled():
-    from diffrig.tilt import ROLL_GAIN, ROLL_MIN, roll
+    """Neither cue turns a character standing upright, the MakeHuman ones whose heeled shoes give
+    their floor a slope of up to 5° included."""
+    from diffrig import tilt
 
-    for relative in (T_POSE, MULTIPART, DRESS):
-        theta, gain = roll(diffrig.load_mesh(shared_file(relative)).vertices)
-        assert abs(theta) < ROLL_MIN or gain > ROLL_GAIN, relative
+    heeled = ("meshes/dress_hair/mh_female_dress_longhair/mh_female_dress_longhair.obj",
+              "meshes/makehuman/mh_female_child/mh_female_child.obj")
+    for relative in (T_POSE, MULTIPART, DRESS, *heeled):
+        m = diffrig.load_mesh(shared_file(relative))
+        assert tilt.level(m) is m, relative
+
+
+def test_pitch_reads_the_floor_and_the_body_axis():
+    """`tilt.pitch` of a mesh turned by θ about X: the floor's slope −θ, the body's lean +θ."""
+    from diffrig import tilt
+    from diffrig.motion.rotations import axis_rotation
+
+    v = np.asarray(diffrig.load_mesh(shared_file(T_POSE)).vertices)
+    for degrees in (12.0, -9.0):
+        floor, body, area = tilt.pitch(v @ axis_rotation(0, np.radians(degrees)).T)
+        assert floor == pytest.approx(-degrees, abs=1.0) and body == pytest.approx(degrees, abs=3.0)
+        assert area > tilt.FLOOR_AREA
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured shortfall: the A* takes the neck's sphere for the head's tip when the arms' paths "
+    "share the upper chest's sphere with the head's path (Pinocchio's sharing penalty); letting "
+    "thick spheres be shared fixes this case but moves the chest on the tuning MakeHuman shapes"))
+def test_a_hair_of_rotation_keeps_the_head_on_the_head():
+    """Turned by 0.15°, a MakeHuman shape packs its spheres a little differently; the arms' paths
+    then share the upper chest's sphere with the head's path, which must not pull the head's tip
+    down to the neck (it did: the head 13 % of the height off, at the chin)."""
+    from diffrig.mesh import mesh_from_arrays, read_arrays
+    from diffrig.motion.rotations import axis_rotation
+
+    v, f = read_arrays(str(shared_file("meshes/makehuman/mh_female_young/mh_female_young.obj")))
+    base = diffrig.rig(mesh_from_arrays(v, f, path="upright.obj"), skin=None)
+    turn = axis_rotation(0, np.radians(0.15))
+    r = diffrig.rig(mesh_from_arrays(v @ turn.T, f, path="turned.obj"), skin=None)
+    gap = np.linalg.norm(r.positions @ turn - base.positions, axis=1) / base.mesh.input_height
+    for name in ("neck", "head", "head_end"):
+        assert gap[base.skeleton.index(name)] < 0.03, (name, gap.round(3))

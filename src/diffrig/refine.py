@@ -41,6 +41,7 @@ class RefineParams(NamedTuple):
     w_anchor: "jax.Array"
     w_centre: "jax.Array"
     w_mirror: "jax.Array"
+    w_length: "jax.Array"
 
 
 class RefineData(NamedTuple):
@@ -70,7 +71,7 @@ class RefineData(NamedTuple):
 
 
 DEFAULT_WEIGHTS = dict(w_medial=300.0, w_proportion=100.0, w_symmetry=0.5, w_direction=1.0,
-                       w_anchor=1.0, w_centre=1.0, w_mirror=1.0)
+                       w_anchor=1.0, w_centre=1.0, w_mirror=1.0, w_length=100.0)
 SECTIONLESS_ANCHOR = 0.1  # anchor weight of joints without a cross-section term
 LIMB_DIRECTION = 0.02  # direction weight of limb bones relative to torso bones
 NEIGHBOURS = 384  # surface samples per joint for the cross-section term

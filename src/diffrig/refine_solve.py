@@ -8,6 +8,8 @@ squared norm (`energy(y, args)`). Summed over bones (N_SAMPLES samples each) and
   trilinear interpolation), plus a stiff penalty on samples that leave the mesh;
 - proportions: within each chain of the reduced skeleton, each bone's share of the chain's length is
   the template's share (scale-free, so any body size works);
+- length: no chain shorter than LENGTH_FLOOR × its template length at the skeleton's scale (the
+  proportions alone are scale-free, so a chain could shrink to a point, e.g. the spine into the hips);
 - symmetry: mirrored bones have equal lengths (Pinocchio's symmetric-pair term, as a log ratio);
 - direction: the unit bone minus the unit template bone, strong for pose-invariant bones (spine,
   girdle, feet), weak for limbs (the pose may differ);
@@ -43,6 +45,8 @@ from .skeleton import Skeleton
 
 SLAB = 0.012  # half-thickness of the cross-section slab (normalised units)
 N_SAMPLES = 10  # samples per bone for the medial term
+LENGTH_FLOOR = 0.5  # a chain's length / its template length × the skeleton's scale, below which it
+# is pulled out (the tuning humanoids' torsos: 0.51-1.14)
 
 
 def _trilinear(field, origin, spacing, pts):
@@ -75,6 +79,9 @@ def residuals(y, args):
     share = bl / chain_len[data.chain_of_bone]
     tshare = tl / tchain_len[data.chain_of_bone]
     r_prop = jnp.sqrt(params.w_proportion) * (share - tshare)
+    scale = bl.sum() / tl.sum()
+    stretch = chain_len[data.chain_of_bone] / (scale * tchain_len[data.chain_of_bone])
+    r_len = jnp.sqrt(params.w_length * tshare) * jnp.minimum(0.0, jnp.log(stretch / LENGTH_FLOOR))
 
     la, lb = bl[data.sym_bones[:, 0]], bl[data.sym_bones[:, 1]]
     r_sym = jnp.sqrt(params.w_symmetry) * jnp.log(la / lb)
@@ -92,7 +99,7 @@ def residuals(y, args):
     r_mirror = jnp.sqrt(params.w_mirror) / 0.01 * jnp.concatenate([
         (0.5 * (xl[:, 0] + xr[:, 0]) - plane), xl[:, 1] - xr[:, 1], xl[:, 2] - xr[:, 2],
         data.central * data.free * (x[:, 0] - plane)])
-    return jnp.concatenate([r_med, r_out, r_prop, r_sym, r_dir, r_anchor, r_centre, r_mirror])
+    return jnp.concatenate([r_med, r_out, r_prop, r_len, r_sym, r_dir, r_anchor, r_centre, r_mirror])
 
 
 def energy(y, args):

@@ -1,4 +1,5 @@
-"""Small tilts: a character leaning to one side, levelled by its mirror plane.
+"""Small tilts: a character leaning to one side, levelled by its mirror plane, or leaning forward
+or back, levelled by the floor it stands on.
 
 The axis-aligned orientation test (`orientation.detect_orientation`) settles which axis is up; a scan or
 a posed export often also leans a few degrees to its side (a roll about the forward axis). Then the
@@ -6,6 +7,9 @@ left/right split of the embedding (`embed`) and the sagittal terms of the refine
 plane, and the rig fails. The roll is read from the body's mirror symmetry: the plane through the
 vertices' centroid, its normal turned by θ about Z from +X, that best reflects the vertex cloud onto
 itself (mean nearest-neighbour distance of the reflected samples, a k-d tree query per angle).
+A forward or backward lean (a pitch about X) has no such plane; it is read from the floor: the
+largest flat group of the convex hull's downward faces (the soles, a hem), confirmed by the body's
+own axis (feet to the top of the head) leaning the same way.
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ ROLL_GAIN = 0.7  # levelled only if the tilted plane's asymmetry is below this �
 # (tuning humanoids tilted by 5°: ≤ 0.35; the upright ones' best plane: ≥ 0.87, but human_male 0.40 at 0.1°)
 ROLL_SPAN = 30.0  # degrees searched each way
 SAMPLES = 1500
+PITCH_MIN = 7.0  # degrees: the floor's slope left alone below this (tuning humanoids, untilted:
+# ≤ 5.0°, MakeHuman shoes with heels)
+PITCH_SPAN = 25.0  # degrees: hull faces steeper than this are no floor
+FLOOR_AREA = 0.02  # the floor's area / the box's footprint, below which it is no floor (points)
 
 
 def _asymmetry(p: np.ndarray, centre: np.ndarray, tree, degrees: float) -> float:
@@ -53,15 +61,54 @@ def roll(vertices: np.ndarray) -> tuple[float, float]:
     return float(fine[k]), float(scores[k] / a0)
 
 
-def level(m: Mesh) -> Mesh:
-    """`m` turned upright about Z if it leans to one side by at least ROLL_MIN degrees and its
-    mirror plane says so clearly (ROLL_GAIN); else `m` itself. The turn is recorded like an
-    orientation fix (`Mesh.rotation`, the repairs), so the rig comes back in the file's frame."""
-    theta, gain = roll(m.vertices)
-    if abs(theta) < ROLL_MIN or gain > ROLL_GAIN:
-        return m
+def pitch(vertices: np.ndarray) -> tuple[float, float, float]:
+    """(the floor's slope about X in degrees, the body axis's lean about X in degrees, the floor's
+    area ÷ the box's footprint): the floor is the largest group of the convex hull's faces facing
+    down within PITCH_SPAN whose normals agree to 1°; the body axis runs from the centroid of the
+    lowest tenth of the vertices to that of the highest. A mesh turned by θ about X reads (−θ, θ)."""
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(vertices, np.float64)
+    hull = ConvexHull(v)
+    n = hull.equations[:, :3]
+    tri = v[hull.simplices]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    down = np.flatnonzero(n[:, 1] < -np.cos(np.radians(PITCH_SPAN)))
+    if not len(down):
+        return 0.0, 0.0, 0.0
+    groups = (n[down] @ n[down].T) > np.cos(np.radians(1.0))
+    totals = groups @ area[down]
+    best = int(np.argmax(totals))
+    normal = (area[down] * groups[best])[:, None] * n[down]
+    normal = normal.sum(0)
+    y = v[:, 1]
+    t = (y - y.min()) / max(float(np.ptp(y)), 1e-12)
+    axis = v[t > 0.9].mean(0) - v[t < 0.1].mean(0)
+    footprint = max(float(np.ptp(v[:, 0]) * np.ptp(v[:, 2])), 1e-12)
+    return (float(np.degrees(np.arctan2(normal[2], -normal[1]))),
+            float(np.degrees(np.arctan2(axis[2], axis[1]))), float(totals[best] / footprint))
+
+
+def _about(axis: int, degrees: float) -> np.ndarray:
     from .motion.rotations import axis_rotation  # a tilted mesh only: not on every rig's import
 
-    return turned(m, axis_rotation(2, np.radians(-theta)),
-                  f"leaning {abs(theta):.1f}° to its {'left' if theta < 0 else 'right'}, levelled by its "
-                  "mirror plane")
+    return axis_rotation(axis, np.radians(degrees))
+
+
+def level(m: Mesh) -> Mesh:
+    """`m` turned upright about Z if it leans to one side by at least ROLL_MIN degrees and its
+    mirror plane says so clearly (ROLL_GAIN), and about X if its floor slopes by at least PITCH_MIN
+    degrees and its body leans the same way; else `m` itself. The turns are recorded like an
+    orientation fix (`Mesh.rotation`, the repairs), so the rig comes back in the file's frame."""
+    theta, gain = roll(m.vertices)
+    if abs(theta) >= ROLL_MIN and gain <= ROLL_GAIN:
+        m = turned(m, _about(2, -theta),
+                   f"leaning {abs(theta):.1f}° to its {'left' if theta < 0 else 'right'}, levelled by "
+                   "its mirror plane")
+    floor, body, area = pitch(m.vertices)
+    leans = body * floor < 0 and abs(body) >= 0.5 * abs(floor)  # the body leans as the floor says
+    if abs(floor) >= PITCH_MIN and area >= FLOOR_AREA and leans:
+        m = turned(m, _about(0, floor),
+                   f"leaning {abs(floor):.1f}° {'forward' if body > 0 else 'back'}, levelled by the "
+                   "floor it stands on")
+    return m
