@@ -1,9 +1,10 @@
-"""Finite-difference checks (float64) of the three gradients of the differentiable layer
+"""Finite-difference checks (float64) of the four gradients of the differentiable layer
 (`diffrig.diff`), on the small low-poly character and a CMU walk:
 
   (a) the joints `diffrig.rig` returns w.r.t. the template positions (refinement + calibration),
   (b) bone-heat skin weights w.r.t. the joint positions (sparse solve, adjoint from its factor),
-  (c) foot sliding of a retargeted walk w.r.t. the character's leg length (IK, implicit adjoint).
+  (c) foot sliding of a retargeted walk w.r.t. the character's leg length (IK, implicit adjoint),
+  (d) fitted skin weights w.r.t. the joint positions (the fit's minimum, implicit adjoint).
 
 Each line: `max relative error X` over random directions (goal ≤ 1e-3).
 
@@ -30,7 +31,7 @@ def main(mesh=MESH, clip=CLIP) -> int:
     from diffrig.diff import check, joints
     from diffrig.motion import read_bvh
     from diffrig.motion.retarget import Target
-    from diffrig.skin import visibility_field
+    from diffrig.skin import skin, visibility_field
 
     for path in (mesh, clip):
         if not Path(path).is_file():
@@ -49,8 +50,11 @@ def main(mesh=MESH, clip=CLIP) -> int:
     target = Target(sk.names, sk.parents, x, float(v[:, 1].min()), float(np.ptp(v[:, 1])))
     c = check.retarget_check(target, read_bvh(str(clip)))
     print(f"(c) foot sliding w.r.t. legs:     max relative error {c['error']:.2e}")
+    start = skin(p.mesh, sk, "learned", positions=x).matrix  # where the fitted method starts
+    d = check.fit_check(v, f, sk, x, start)
+    print(f"(d) fitted weights w.r.t. joints: max relative error {d['error']:.2e}")
     print(f"({time.perf_counter() - t:.0f} s)")
-    return 0 if max(a["error"], b["error"], c["error"]) <= 1e-3 else 1
+    return 0 if max(a["error"], b["error"], c["error"], d["error"]) <= 1e-3 else 1
 
 
 if __name__ == "__main__":

@@ -4,9 +4,11 @@
   solve with its implicit adjoint, then the landmark calibration): what `diffrig.rig` returns;
 - `heat`: bone-heat skin weights from the joint positions (a sparse solve whose VJP reuses its
   factor, `sparse`);
+- `fit`: the fitted skin weights (`skin.fit`'s objective minimised on the simplex) from the joint
+  positions, the heat weights and the terms' weights, through the minimum by an implicit adjoint;
 - `retarget`: a clip's rotations and root path on a character from its joints, legs by IK with an
   implicit adjoint, and the foot sliding of the result;
-- `check`: float64 finite-difference checks of all three.
+- `check`: float64 finite-difference checks of all four.
 
 The submodules import JAX when imported; this package itself does not (the pipeline imports
 `diff.calibration`, numpy only).

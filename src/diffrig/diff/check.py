@@ -1,7 +1,8 @@
 """Finite-difference checks of the layer's gradients (float64), for the tests and
 examples/grad_check.py: L(θ) = ⟨f(θ), c⟩ for a fixed random c, jax.grad of L against central
 differences along random unit directions u. Each check can be run with a deliberately wrong
-gradient (`wrong=True`) to show that the comparison catches it.
+gradient (`wrong=True`) to show that the comparison catches it; `fit_check` gives its wrong
+gradient's error beside the right one's, from the same compiled program and differences.
 """
 
 from __future__ import annotations
@@ -37,13 +38,20 @@ def relative_error(directional, fd) -> float:
     return float((np.abs(g - d) / np.maximum(np.maximum(np.abs(g), np.abs(d)), 1e-300)).max())
 
 
+def directions(shape, seed: int = 0, n: int = DIRECTIONS) -> list:
+    """n random unit directions of `shape` (the same for the same seed)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        u = rng.standard_normal(shape)
+        out.append(u / np.linalg.norm(u))
+    return out
+
+
 def directional(loss, theta, grad, eps: float, seed: int = 0, n: int = DIRECTIONS):
     """(g·u, central differences) along n random unit directions of theta's shape."""
-    rng = np.random.default_rng(seed)
     gs, fds = [], []
-    for _ in range(n):
-        u = rng.standard_normal(np.shape(theta))
-        u /= np.linalg.norm(u)
+    for u in directions(np.shape(theta), seed, n):
         gs.append(float(np.sum(np.asarray(grad) * u)))
         fds.append((float(loss(theta + eps * u)) - float(loss(theta - eps * u))) / (2 * eps))
     return np.array(gs), np.array(fds)
@@ -127,3 +135,45 @@ def retarget_check(target, motion, *, frames=slice(0, 90), wrong: bool = False, 
         fd = np.array([(float(f(1.0 + eps)) - float(f(1.0 - eps))) / (2 * eps)])
         value = float(f(1.0))
     return dict(error=relative_error(g, fd), grad=g, fd=fd, loss=value)
+
+
+def fit_check(vertices, faces, skeleton, joints, heat_w, *, wrt=("positions",), n: int = DIRECTIONS,
+              eps: float = 1e-5, options=None) -> dict:
+    """(d): the fitted skin weights (`fit.fitted`) w.r.t. the joint positions ('positions'), the heat
+    weights ('heat') and the terms' weights ('lambdas') named in `wrt`, through the fit's minimum
+    by its implicit adjoint; per argument, n directions. The finite differences re-solve from the
+    minimum at `joints` (the same minimum in a few Newton steps; the start is not differentiated).
+    Also the deliberately wrong gradient of the same program: the adjoint's solve with the Hessian
+    replaced by the identity (λ = z̄), against the same differences ('wrong_error')."""
+    import jax
+    import jax.numpy as jnp
+
+    from . import fit as F
+
+    with float64():
+        p = F.plan(vertices, faces, skeleton.parents, joints, heat_w, options=options, dtype=np.float64)
+        at = {"positions": jnp.asarray(joints, jnp.float64), "heat": p.arrays["heat"],
+              "lambdas": p.arrays["lambdas"]}
+        c = jnp.asarray(np.random.default_rng(4).standard_normal(at["heat"].shape))
+
+        def loss(a, start):
+            w = F.minimum(a["positions"], a["heat"], p, a["lambdas"], start=start)
+            return jnp.sum(F.weights(w, p) * c), w
+
+        value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        (_, w), grad = value_and_grad(at, p.start)
+        adjoint = F._adjoint_numpy
+        F._adjoint_numpy = lambda static, values, free, rhs: np.where(free, rhs, 0).astype(rhs.dtype)
+        try:
+            _, bad = value_and_grad(at, p.start)
+        finally:
+            F._adjoint_numpy = adjoint
+        out = {"errors": {}, "wrong_errors": {}, "grad": {}, "fd": {}}
+        for i, name in enumerate(wrt):
+            f = lambda x: value_and_grad({**at, name: x}, w)[0][0]
+            g, fd = directional(f, at[name], grad[name], eps, seed=i, n=n)
+            g_bad = [float(np.sum(np.asarray(bad[name]) * u)) for u in directions(np.shape(at[name]), i, n)]
+            out["errors"][name] = relative_error(g, fd)
+            out["wrong_errors"][name] = relative_error(g_bad, fd)
+            out["grad"][name], out["fd"][name] = g, fd
+    return {**out, "error": max(out["errors"].values()), "wrong_error": min(out["wrong_errors"].values())}

@@ -17,7 +17,9 @@ lumped mass. Each vertex keeps 4 candidate joints (its largest heat weights, the
 owners) and its weights are the softmax of 4 logits θ_i: always on the simplex with ≤ 4 influences
 (glTF's limit), no constraint needed. The loss is a pure `loss(theta, args)`, minimised with
 optimistix's L-BFGS; joint positions enter through `args`, so `jax.grad` of the loss with respect to
-the skeleton is available (`loss_grad_positions`).
+the skeleton is available (`loss_grad_positions`). `weight_loss` is the same objective of the weights
+themselves: `diffrig.diff.fit` minimises it on the simplex to convergence (projected Newton) and
+differentiates the minimum (implicit adjoint); `FitOptions(solver="newton")` gives that minimum here.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class FitOptions:
     max_angle_deg: float = 40.0
     seed: int = 1  # the benchmark's poses use seed 0: fitting never sees them
     max_steps: int = 200
+    solver: str = "lbfgs"  # or "newton": the minimum itself (`diffrig.diff.fit`), as differentiated there
 
 
 def pose_transforms(parents: tuple, positions, rotations):
@@ -72,11 +75,17 @@ def loss(theta, args):
     (k, J, 3, 3), edges (m, 2), edge_rest2 (m,), edge_weight (m,), mass (n,), heat (n, J), lambdas (3,),
     parents (static tuple, closed over by the caller via functools.partial)."""
     import jax
+
+    return weight_loss(jax.nn.softmax(theta, axis=-1), args)
+
+
+def weight_loss(w, args):
+    """`loss` of the candidates' weights w (n, 4) themselves (rows on the simplex), for solvers that
+    keep the weights on the simplex (`diffrig.diff.fit`)."""
     import jax.numpy as jnp
 
     v, cand = args["vertices"], args["candidates"]
     T = pose_transforms(args["parents"], args["positions"], args["rotations"])  # (k, J, 3, 4)
-    w = jax.nn.softmax(theta, axis=-1)
     Tc = T[:, cand]  # (k, n, 4, 3, 4)
     moved = jnp.einsum("kncab,nb->knca", Tc[..., :3], v) + Tc[..., 3]
     x = jnp.einsum("nc,knca->kna", w, moved)
@@ -109,8 +118,17 @@ def candidates(heat_w, vertices, bones_start, bones_end, bones_owner, k: int = I
     return np.where(valid, order, order[:, :1])  # fewer owners than k: repeat the first
 
 
-def fit_args(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions):
-    """The arrays `loss` needs (float32), and the initial logits."""
+def repeated(cand) -> np.ndarray:
+    """(n, k) bool: the candidates that repeat an earlier one of their vertex (the padding of
+    `candidates` where a vertex has fewer owners than k)."""
+    dup = np.zeros(np.shape(cand), bool)
+    for c in range(1, dup.shape[1]):
+        dup[:, c] = (cand[:, c:c + 1] == cand[:, :c]).any(1)
+    return dup
+
+
+def fit_args(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions, dtype=np.float32):
+    """The arrays `loss` needs (float32, or `dtype`), the initial logits and the candidates."""
     import jax.numpy as jnp
 
     from .heat import solid_faces
@@ -129,16 +147,13 @@ def fit_args(vertices, faces, parents, positions, heat_w, bones, opts: FitOption
     cand = candidates(heat_w, v, bones.start, bones.end, bones.owner)
     rotations = random_rotations(opts.poses, len(parents), opts.max_angle_deg, opts.seed)
     h0 = np.take_along_axis(heat_w, cand, 1)
-    dup = np.zeros(cand.shape, bool)  # padded repeats start with no weight of their own
-    for c in range(1, cand.shape[1]):
-        dup[:, c] = (cand[:, c:c + 1] == cand[:, :c]).any(1)
-    theta0 = np.where(dup, -30.0, np.log(np.maximum(h0, 1e-3)))
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    args = {"vertices": f32(v), "candidates": jnp.asarray(cand, jnp.int32), "positions": f32(positions),
-            "rotations": f32(rotations), "edges": jnp.asarray(edges, jnp.int32),
-            "edge_rest2": f32(rest2), "edge_weight": f32(ew), "mass": f32(mass_matrix(v, faces).diagonal()),
-            "heat": f32(heat_w), "lambdas": f32([opts.stretch, opts.smooth, opts.heat])}
-    return f32(theta0), args, cand
+    theta0 = np.where(repeated(cand), -30.0, np.log(np.maximum(h0, 1e-3)))  # repeats: no weight of their own
+    cast = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
+    args = {"vertices": cast(v), "candidates": jnp.asarray(cand, jnp.int32), "positions": cast(positions),
+            "rotations": cast(rotations), "edges": jnp.asarray(edges, jnp.int32),
+            "edge_rest2": cast(rest2), "edge_weight": cast(ew), "mass": cast(mass_matrix(v, faces).diagonal()),
+            "heat": cast(heat_w), "lambdas": cast([opts.stretch, opts.smooth, opts.heat])}
+    return cast(theta0), args, cand
 
 
 def _split(args):
@@ -180,6 +195,10 @@ def fit_weights(vertices, faces, parents, positions, heat_w, bones=None, options
     opts = options or FitOptions()
     if bones is None:
         bones = skin_bones(parents, positions, vertices, faces)
+    if opts.solver == "newton":
+        return _fit_newton(vertices, faces, parents, positions, heat_w, bones, opts)
+    if opts.solver != "lbfgs":
+        raise ValueError(f"unknown fit solver '{opts.solver}' (expected lbfgs or newton)")
     theta0, args, cand = fit_args(vertices, faces, parents, positions, np.asarray(heat_w), bones, opts)
     parents_t, arrays = _split({**args, "parents": tuple(int(p) for p in parents)})
     theta, steps, l0, l1 = _solver(parents_t, opts.max_steps)(theta0, arrays)
@@ -189,6 +208,27 @@ def fit_weights(vertices, faces, parents, positions, heat_w, bones=None, options
     np.add.at(W, (np.repeat(np.arange(len(W)), cand.shape[1]), cand.ravel()), w.ravel())
     return normalise(W), {"loss_before": float(l0), "loss_after": float(l1), "steps": int(steps),
                           "poses": opts.poses}
+
+
+def _fit_newton(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions):
+    """`fit_weights` by `diffrig.diff.fit`'s projected Newton solve (the objective's minimum)."""
+    import jax
+
+    from ..diff import fit as diff_fit
+    from .heat import normalise
+
+    p = diff_fit.plan(vertices, faces, parents, positions, heat_w, bones, opts)
+
+    @jax.jit
+    def solve(p):
+        fn = lambda w: weight_loss(w, {**p.arrays, "parents": p.static.parents})
+        w, steps, ok = diff_fit.newton(p.start, p.arrays, p, max_steps=opts.max_steps)
+        return diff_fit.weights(w, p), steps, ok, fn(p.start), fn(w)
+
+    W, steps, ok, l0, l1 = solve(p)
+    return normalise(np.asarray(W, np.float64)), {"loss_before": float(l0), "loss_after": float(l1),
+                                                  "steps": int(steps), "converged": bool(ok),
+                                                  "poses": opts.poses, "solver": "newton"}
 
 
 def loss_grad_positions(theta, args):
