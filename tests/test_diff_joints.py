@@ -30,6 +30,26 @@ def test_layer_gives_the_joints_rig_returns(small_rig, problem):
     assert np.abs(np.asarray(joints.refined(params, data)) - small_rig.normalised).max() > 1e-3
 
 
+def test_layer_follows_rig_on_a_leaning_mesh(small_mesh_path):
+    """On the small character rolled 8° about its forward axis, which rig levels first, the layer's
+    problem is levelled too and gives the joints rig returns."""
+    import jax
+
+    import diffrig
+    from diffrig.mesh import mesh_from_arrays, read_arrays
+    from diffrig.motion.rotations import axis_rotation
+
+    v, f = read_arrays(str(small_mesh_path))
+    centre = v.mean(axis=0)
+    leaning = (v - centre) @ axis_rotation(2, np.radians(8.0)).T + centre
+    r = diffrig.rig(mesh_from_arrays(leaning, f, path="leaning.obj"), skin=None)
+    assert any("levelled" in x for x in r.diagnostics["mesh"]["repairs"])
+    p = joints.problem(mesh_from_arrays(leaning, f, path="leaning.obj"))
+    params, data = joints.fields(p)
+    x = np.asarray(jax.jit(joints.joints)(params, data, joints.calibration(params, data, p)))
+    np.testing.assert_allclose(x, r.normalised, atol=2e-6)
+
+
 def test_numpy_and_jax_calibrations_agree(problem):
     """The same plan applied in numpy (rig) and in JAX (the layer), from the same refined joints."""
     import jax.numpy as jnp
@@ -73,3 +93,45 @@ def test_plan_applied_is_what_refine_calibrate_returns(problem):
             sec = enclosing_section(problem.vertices, problem.faces, x[m.joint], normal)
             np.testing.assert_allclose(c, sec.centroid, atol=1e-9)
             assert abs(r - sec.radius) < 1e-9
+
+
+def _templates(params, n: int = 3, scale: float = 0.01):
+    """n template parameter sets: the template's positions moved at random by about `scale`."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    t = np.asarray(params.template)
+    moved = np.stack([t + scale * rng.standard_normal(t.shape) for _ in range(n)])
+    return jnp.asarray(moved, params.template.dtype)
+
+
+def test_vmap_and_jit(problem):
+    """`joints.joints` under jax.jit(jax.vmap(...)) over a batch of template parameter sets gives each
+    set's joints as calling it one at a time does: to 1e-8 in float64 where the solve converges
+    tightly (the smooth regime of the gradient check), and to 2e-3 in float32 with rig's
+    tolerances, where rounding alone (batched or fused operations) moves the Levenberg–Marquardt
+    path by up to ~1e-3. The sets' joints differ by well over either tolerance."""
+    import jax
+    import jax.numpy as jnp
+
+    with check.float64():
+        params, data = joints.fields(problem, np.float64)
+        params = params._replace(**{k: jnp.float64(v) for k, v in check.SMOOTH_WEIGHTS.items()})
+        cal = joints.calibration(params, data, problem, **check.TIGHT)
+        ts = _templates(params)
+        f = lambda t: joints.joints(params._replace(template=t), data, cal, **check.TIGHT)
+        batched = np.asarray(jax.jit(jax.vmap(f))(ts))
+        one = np.stack([np.asarray(f(t)) for t in ts])
+    assert batched.dtype == np.float64
+    np.testing.assert_allclose(batched, one, atol=1e-8)
+    assert min(np.abs(one[i] - one[j]).max() for i in range(3) for j in range(i)) > 1e-3
+
+    params, data = joints.fields(problem)
+    cal = joints.calibration(params, data, problem)
+    ts = _templates(params)
+    f = lambda t: joints.joints(params._replace(template=t), data, cal)
+    batched = np.asarray(jax.jit(jax.vmap(f))(ts))
+    one = np.stack([np.asarray(jax.jit(f)(t)) for t in ts])
+    assert batched.dtype == np.float32 and np.isfinite(batched).all()
+    np.testing.assert_allclose(batched, one, atol=2e-3)
+    assert min(np.abs(one[i] - one[j]).max() for i in range(3) for j in range(i)) > 1e-2

@@ -73,13 +73,16 @@ class Problem(NamedTuple):
 
 def problem(mesh, template=None) -> Problem:
     """The stages before the refinement on `mesh` (a path or a `diffrig.Mesh`), as `diffrig.rig` runs
-    them (its orientation and second tries included)."""
+    them by default (its levelling, orientation and second tries included)."""
     from .. import discretize, embed, pipeline
     from ..mesh import Mesh, load_mesh
     from ..skeleton import humanoid
+    from ..tilt import level
 
     template = humanoid() if template is None else template
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
+    if m.report is not None:
+        m = level(m)
     d = discretize.discretize(m.vertices, m.faces)
     e = embed.embed(d, template, m.vertices)
     m, d, e = pipeline._settle_orientation(m, d, e, template, 128)
