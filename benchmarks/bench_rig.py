@@ -531,8 +531,8 @@ def main(argv=None) -> int:
     print(f"wrote {out / 'rig.json'} and {out / 'rig.md'} ({time.perf_counter() - t0:.0f} s)")
     if res["summary"]:
         print(res["summary"])
-    if args.readme:
-        rig_report.update_readme(sections, res["summary"])
+    if args.readme:  # a quick run times nothing, so it leaves the timings section as it is
+        rig_report.update_readme(sections, res["summary"], timings=not args.quick)
     return 0
 
 

@@ -337,13 +337,14 @@ def replace_in_documents(tag: str, content: str) -> list[Path]:
     return changed
 
 
-def update_readme(sections: dict, summary: str = "") -> bool:
-    """Replace the timings, accuracy and characters sections between their markers, in README.md or
-    docs/*.md (each only where its markers exist); False if none was found."""
+def update_readme(sections: dict, summary: str = "", timings: bool = True) -> bool:
+    """Replace the timings (if `timings`), accuracy and characters sections between their markers,
+    in README.md or docs/*.md (each only where its markers exist); False if none was found."""
     done = []
-    for tag, content in (("timings", (summary + "\n\n" if summary else "") + sections["timings"]),
-                         ("accuracy", sections["accuracy"]),
-                         ("characters", sections["summary"] + "\n\n" + sections["characters"])):
+    parts = (("timings", (summary + "\n\n" if summary else "") + sections["timings"]),
+             ("accuracy", sections["accuracy"]),
+             ("characters", sections["summary"] + "\n\n" + sections["characters"]))
+    for tag, content in parts[0 if timings else 1:]:
         if replace_in_documents(tag, content):
             done.append(tag)
     if not done:
