@@ -186,8 +186,6 @@ FIT_LEAK = 0.3  # the start's largest share on the wrong bone
 FIT_WEIGHT_TOLERANCE = 0.01
 
 
-@pytest.mark.xfail(strict=True, reason="skin.fit's L-BFGS skips every curvature update at this loss "
-                   "scale (<d grad, d theta> under float32 eps), so the fit crawls like gradient descent")
 def test_fitted_weights_recover_a_rigid_binding():
     """What the fit is for: weights under which the skinned mesh keeps its edge lengths in any pose.
     For two separate tubes, one around each bone, the binding that moves each tube rigidly with its

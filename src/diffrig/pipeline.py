@@ -99,29 +99,17 @@ def _one_blas_thread(fn):
     return limited
 
 
-@_one_blas_thread
-def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None = None,
-        refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
-        skin_prior="auto", progress=None, solver=None) -> Rig:
-    """Embed a skeleton in a humanoid mesh and skin it.
-
-    mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
-    (default: `humanoid()`); fix_orientation: None (default) rotates a mesh that lies down, faces
-    away or leans to one side (`tilt.level`) into +Y up, facing +Z where the tests are sure; True
-    also where they are not; False never rotates; refine: run the JAX refinement after the A* search;
-    skin: 'auto', 'learned', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s
-    methods); skin_prior: for 'learned' and 'fitted', the artist's conventions to start from
-    (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
-    progress: optional callable receiving each stage's name as it starts;
-    solver: where the refinement's solve runs (`refine.refine`'s `solver`; the CLI passes a
-    `prewarm.SolverProcess`); default: in this process.
-    Raises MeshError / RigError with one-line messages for user mistakes.
-    """
+def embedded(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None = None,
+             resolution: int = 128, timings: dict | None = None, progress=None):
+    """The stages before the refinement, as `rig` runs them: load and level the mesh, discretize,
+    embed, settle the orientation, the second tries. Returns (mesh, discretization, embedding,
+    the template embedded); `timings` (a dict) gets each stage's seconds; `progress` as `rig`'s.
+    Raises MeshError / RigError with one-line messages."""
     from . import discretize as disc_mod
     from . import embed as embed_mod
 
     template = humanoid() if template is None else template
-    timings: dict = {}
+    timings = {} if timings is None else timings
     with _timed(timings, "load", progress):
         m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh, fix_orientation=fix_orientation)
         if fix_orientation is not False and m.report is not None:
@@ -140,12 +128,37 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
             d, e, posed = _second_tries(m, d, e, template)
         except ValueError as exc:
             raise RigError(where, str(exc)) from None
-        orient = m.report.orientation if m.report else None
-        why = humanoid_refusal(m.vertices, d.inside, template.names, e.positions,
-                               embedded=bool(e.spheres), spacing=d.spacing,
-                               orientation_doubt=bool(orient is not None and orient.doubts))
-        if why:
-            raise RigError(where, why)
+    return m, d, e, posed
+
+
+@_one_blas_thread
+def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None = None,
+        refine: bool = True, resolution: int = 128, skin: str | None = DEFAULT_SKIN,
+        skin_prior="auto", progress=None, solver=None) -> Rig:
+    """Embed a skeleton in a humanoid mesh and skin it.
+
+    mesh: a path (OBJ/OFF/PLY/STL/glTF/GLB) or a `Mesh` from `load_mesh`; template: a `Skeleton`
+    (default: `humanoid()`); fix_orientation: None (default) rotates a mesh that lies down, faces
+    away or leans to one side (`tilt.level`) into +Y up, facing +Z where the tests are sure; True
+    also where they are not; False never rotates; refine: run the JAX refinement after the A* search;
+    skin: 'auto', 'learned', 'heat', 'fitted', 'nearest' or None (no weights; `skin.skin`'s
+    methods); skin_prior: for 'learned' and 'fitted', the artist's conventions to start from
+    (`skin.skin`'s `prior`: 'auto', None, a name, a path or a SkinPrior);
+    progress: optional callable receiving each stage's name as it starts;
+    solver: where the refinement's solve runs (`refine.refine`'s `solver`; the CLI passes a
+    `prewarm.SolverProcess`); default: in this process.
+    Raises MeshError / RigError with one-line messages for user mistakes.
+    """
+    template = humanoid() if template is None else template
+    timings: dict = {}
+    m, d, e, posed = embedded(mesh, template, fix_orientation=fix_orientation, resolution=resolution,
+                              timings=timings, progress=progress)
+    orient = m.report.orientation if m.report else None
+    why = humanoid_refusal(m.vertices, d.inside, template.names, e.positions,
+                           embedded=bool(e.spheres), spacing=d.spacing,
+                           orientation_doubt=bool(orient is not None and orient.doubts))
+    if why:
+        raise RigError(m.path or "<mesh>", why)
     positions = e.positions
     diag = {
         "mesh": m.report.as_dict() if m.report else {},

@@ -74,19 +74,9 @@ class Problem(NamedTuple):
 def problem(mesh, template=None) -> Problem:
     """The stages before the refinement on `mesh` (a path or a `diffrig.Mesh`), as `diffrig.rig` runs
     them by default (its levelling, orientation and second tries included)."""
-    from .. import discretize, embed, pipeline
-    from ..mesh import Mesh, load_mesh
-    from ..skeleton import humanoid
-    from ..tilt import level
+    from .. import pipeline
 
-    template = humanoid() if template is None else template
-    m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
-    if m.report is not None:
-        m = level(m)
-    d = discretize.discretize(m.vertices, m.faces)
-    e = embed.embed(d, template, m.vertices)
-    m, d, e = pipeline._settle_orientation(m, d, e, template, 128)
-    d, e, posed = pipeline._second_tries(m, d, e, template)
+    m, d, e, posed = pipeline.embedded(mesh, template)
     return Problem(d, posed, np.asarray(e.positions, np.float64), m.vertices, m.faces, m)
 
 

@@ -170,6 +170,7 @@ def _solver(parents: tuple, max_steps: int):
     key = (parents, max_steps)
     if key not in _SOLVERS:
         import equinox as eqx
+        import jax
         import optimistix as optx
 
         def fn(theta, arrays):
@@ -177,8 +178,12 @@ def _solver(parents: tuple, max_steps: int):
 
         @eqx.filter_jit
         def solve(theta0, arrays):
+            # the loss over its starting value: at the loss's own scale (~1e-3) the curvature pairs
+            # fall under float32's eps, and optimistix then skips every L-BFGS update
+            scale = jax.lax.stop_gradient(fn(theta0, arrays))
             solver = optx.LBFGS(rtol=1e-6, atol=1e-8)
-            sol = optx.minimise(fn, solver, theta0, arrays, max_steps=max_steps, throw=False)
+            sol = optx.minimise(lambda th, a: fn(th, a) / scale, solver, theta0, arrays,
+                                max_steps=max_steps, throw=False)
             return sol.value, sol.stats["num_steps"], fn(theta0, arrays), fn(sol.value, arrays)
 
         _SOLVERS[key] = solve
