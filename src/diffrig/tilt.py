@@ -27,6 +27,7 @@ SAMPLES = 1500
 PITCH_MIN = 7.0  # degrees: the floor's slope left alone below this (tuning humanoids, untilted:
 # ≤ 5.0°, MakeHuman shoes with heels)
 PITCH_SPAN = 25.0  # degrees: hull faces steeper than this are no floor
+FLOOR_SLAB = 0.25  # the floor is sought among the vertices in this lowest fraction of the height
 FLOOR_AREA = 0.02  # the floor's area / the box's footprint, below which it is no floor (points)
 
 
@@ -69,9 +70,12 @@ def pitch(vertices: np.ndarray) -> tuple[float, float, float]:
     from scipy.spatial import ConvexHull
 
     v = np.asarray(vertices, np.float64)
-    hull = ConvexHull(v)
+    y = v[:, 1]
+    t = (y - y.min()) / max(float(np.ptp(y)), 1e-12)
+    low = v[t < FLOOR_SLAB]  # the hull's underside is the lowest slab's
+    hull = ConvexHull(low)
     n = hull.equations[:, :3]
-    tri = v[hull.simplices]
+    tri = low[hull.simplices]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     down = np.flatnonzero(n[:, 1] < -np.cos(np.radians(PITCH_SPAN)))
     if not len(down):
@@ -81,8 +85,6 @@ def pitch(vertices: np.ndarray) -> tuple[float, float, float]:
     best = int(np.argmax(totals))
     normal = (area[down] * groups[best])[:, None] * n[down]
     normal = normal.sum(0)
-    y = v[:, 1]
-    t = (y - y.min()) / max(float(np.ptp(y)), 1e-12)
     axis = v[t > 0.9].mean(0) - v[t < 0.1].mean(0)
     footprint = max(float(np.ptp(v[:, 0]) * np.ptp(v[:, 2])), 1e-12)
     return (float(np.degrees(np.arctan2(normal[2], -normal[1]))),
