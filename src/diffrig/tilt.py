@@ -67,13 +67,16 @@ def pitch(vertices: np.ndarray) -> tuple[float, float, float]:
     area ÷ the box's footprint): the floor is the largest group of the convex hull's faces facing
     down within PITCH_SPAN whose normals agree to 1°; the body axis runs from the centroid of the
     lowest tenth of the vertices to that of the highest. A mesh turned by θ about X reads (−θ, θ)."""
-    from scipy.spatial import ConvexHull
+    from scipy.spatial import ConvexHull, QhullError
 
     v = np.asarray(vertices, np.float64)
     y = v[:, 1]
     t = (y - y.min()) / max(float(np.ptp(y)), 1e-12)
     low = v[t < FLOOR_SLAB]  # the hull's underside is the lowest slab's
-    hull = ConvexHull(low)
+    try:
+        hull = ConvexHull(low)
+    except (QhullError, ValueError):  # a flat slab (a box's four corners): no floor to read
+        return 0.0, 0.0, 0.0
     n = hull.equations[:, :3]
     tri = low[hull.simplices]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
