@@ -52,3 +52,26 @@ def test_ik_puts_the_feet_on_their_goals(setup):
     rot, root = retarget.retarget(j, clip)
     assert (float(retarget.foot_sliding(j, rot, root, clip))
             < float(retarget.foot_sliding(j, jnp.asarray(clip.rotations), root, clip)))
+
+
+def test_vmap_and_jit(setup):
+    """`retarget` and `foot_sliding` under jax.jit(jax.vmap(...)) over characters with longer or
+    shorter legs give each character's sliding as calling them one at a time does, and the
+    characters' slidings differ by far more than that."""
+    import jax
+    import jax.numpy as jnp
+
+    target, motion = setup
+    clip = retarget.prepare(target, motion, slice(0, 60), dtype=np.float32)
+    j = jnp.asarray(target.positions, jnp.float32)
+
+    def sliding(s):
+        x = retarget.scale_legs(j, clip, s)
+        rot, root = retarget.retarget(x, clip)
+        return retarget.foot_sliding(x, rot, root, clip)
+
+    scales = jnp.asarray([0.9, 1.0, 1.1], jnp.float32)
+    batched = np.asarray(jax.jit(jax.vmap(sliding))(scales))
+    one = np.array([float(jax.jit(sliding)(s)) for s in scales])
+    np.testing.assert_allclose(batched, one, rtol=1e-3)
+    assert np.ptp(one) > 10 * 1e-3 * np.abs(one).max()

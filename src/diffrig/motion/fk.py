@@ -148,8 +148,9 @@ def _forward_kinematics(parents, offsets, local_rotations, root_translation):
     for idx, par in levels(parents):
         i, p = np.array(idx), np.array(par)
         gp = g[..., p, :, :]
-        x = x.at[..., i, :].set(x[..., p, :] + jnp.einsum("...ab,...b->...a", gp, t[..., i, :]))
-        g = g.at[..., i, :, :].set(gp @ rot[..., i, :, :])
+        # products as sums of elementwise products: batched matmuls here fail XLA's verifier under vmap
+        x = x.at[..., i, :].set(x[..., p, :] + (gp * t[..., i, None, :]).sum(-1))
+        g = g.at[..., i, :, :].set((gp[..., :, :, None] * rot[..., i, None, :, :]).sum(-2))
     return x, g
 
 
