@@ -1,7 +1,7 @@
 """Discretization stage: depth field, medial samples, packed spheres and the sphere graph.
 
 Pinocchio (Baran & Popović 2007, §3.1) builds an adaptive octree of the exact signed distance with a
-ray-parity inside test; that is 60-75 % of its run time and fails on open or multi-part meshes. Here:
+ray-parity inside test, the bulk of its run time, which fails on open or multi-part meshes. Here:
 
 - inside/outside from the *generalised winding number* (Jacobson et al. 2013, "Robust inside-outside
   segmentation using generalized winding numbers"; fast approximation of Barill et al. 2018), evaluated
@@ -115,9 +115,8 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
 
     The depth is the exact signed distance (libigl's AABB tree) at the inside grid points and a
     band of two 6-steps around them; beyond the band, minus the distance to the nearest inside grid
-    point (a Euclidean distance transform: the taxicab distance, 8× cheaper, was tried: it reads
-    thin parts without inside voxels, such as fingers, as farther outside, and made bone heat's
-    deformation error up to 1.7 % worse). The transform runs in the worker thread once the band is
+    point (a Euclidean distance transform; a taxicab one would read thin parts without inside
+    voxels, such as fingers, as farther outside, which bone heat's visibility feels). The transform runs in the worker thread once the band is
     measured (scipy releases the GIL for much of it; during libigl's two-threaded queries it only
     slowed them), while the caller goes on; the first grid holds −√3 h beyond the band instead.
     That is the transform's exact value at every point outside the band that shares a grid cell
@@ -176,7 +175,7 @@ def worker():
 
 def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
     """Binary dilation by the 6-neighbourhood (scipy.ndimage.binary_dilation's default structure,
-    the same result), as shifted ORs: 5-10× faster on the rig's grid."""
+    the same result), as shifted ORs, which are faster on the rig's grid."""
     out = mask
     for _ in range(iterations):
         prev, out = out, out.copy()
@@ -281,13 +280,12 @@ def inside_mask(v, f, origin, h, shape) -> np.ndarray:
 
     The winding number is only evaluated at the surface cells (`surface_voxels`); every connected
     region (6-neighbours) of the other grid points lies wholly inside or outside, so one evaluation
-    per region labels it (a 4-5× saving over evaluating every grid point). Why no region crosses the
+    per region labels it, instead of one per grid point. Why no region crosses the
     surface: where the segment between two 6-neighbours p, q crosses it at x, a lattice sample lies
     within ½ h / √3 ≈ 0.29 h of x (the lattice's triangles have edges ≤ h / 2), and that sample is
     nearer to p or q than to any other grid point (at worst, x at the midpoint of pq: ≤ 0.79 h
-    against ≥ √1.25 h − 0.29 h ≈ 0.83 h), so it marks p or q. (Dilating the surface cells by one,
-    as this did before, changed no grid point's label on the shared meshes and evaluated 2.3× more
-    points.)"""
+    against ≥ √1.25 h − 0.29 h ≈ 0.83 h), so it marks p or q; no dilation of the surface cells is
+    needed."""
     import scipy.ndimage as ndi
 
     winding = lambda flat: surface_queries(v, f).inside(grid_points(flat, origin, h, shape))
@@ -404,9 +402,7 @@ def sphere_graph(centers: np.ndarray, radii: np.ndarray, grid: Grid, n_samples: 
             # relaxed Gabriel: at most two other centres strictly inside the diametral ball (the
             # pair's own centres lie on its sphere, so the third nearest to the midpoint is then on
             # or outside it). The strict test (none inside) thins the graph where spheres crowd,
-            # in the torso and at the hips, and measured worse: landmark error 1.23 % instead of
-            # 0.79 % on the four MakeHuman shapes, the penalties' and calibration's constants left
-            # as they are.
+            # in the torso and at the hips, and places the landmarks worse.
             found.append(e[nearest[:, 2] >= half * (1 - 1e-9)])
         except Exception:  # degenerate (flat) point sets have no 3D Delaunay
             pass
