@@ -64,9 +64,10 @@ def roll(vertices: np.ndarray) -> tuple[float, float]:
 
 def pitch(vertices: np.ndarray) -> tuple[float, float, float]:
     """(the floor's slope about X in degrees, the body axis's lean about X in degrees, the floor's
-    area ÷ the box's footprint): the floor is the largest group of the convex hull's faces facing
-    down within PITCH_SPAN whose normals agree to 1°; the body axis runs from the centroid of the
-    lowest tenth of the vertices to that of the highest. A mesh turned by θ about X reads (−θ, θ)."""
+    area ÷ the box's footprint): the floor is the largest group of faces of the lowest FLOOR_SLAB's
+    convex hull facing down within PITCH_SPAN whose normals agree to 1°; the body axis runs from the
+    centroid of the lowest tenth of the vertices to that of the highest. A mesh turned by θ about X
+    reads (−θ, θ)."""
     from scipy.spatial import ConvexHull, QhullError
 
     v = np.asarray(vertices, np.float64)
