@@ -14,16 +14,14 @@ import json
 import os
 import sys
 
+from .jax_cache import set_environment
+
 EXIT_USER_ERROR = 2
 
 
 def _enable_compilation_cache() -> None:
     """Persistent JAX compilation cache, so a second CLI run does not recompile the solvers."""
-    cache = os.environ.get("DIFFRIG_JAX_CACHE") or os.path.join(
-        os.path.expanduser("~"), ".cache", "diffrig", "jax")
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+    cache = set_environment()
     # and ahead-of-time copies of the refinement's solve (see refine_aot.AOT_ENV): no tracing at start
     os.environ.setdefault("DIFFRIG_AOT_CACHE", cache.rstrip(os.sep) + "-aot")
 

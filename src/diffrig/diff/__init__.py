@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import os
 
+from ..jax_cache import set_environment
+
 
 def persistent_cache() -> None:
     """Use diffrig's persistent JAX compilation cache (the CLI's folder) in this process: call before
     JAX compiles anything, so that a second run of a script skips compiling the solvers."""
-    cache = os.environ.get("DIFFRIG_JAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffrig", "jax")
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+    set_environment()
     import jax
 
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
