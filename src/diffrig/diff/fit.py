@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..skin import fit as skin_fit
+from .pytrees import register_static_tail
 
 DIFFERENTIABLE = ("positions", "heat", "lambdas")
 _TOKENS = itertools.count()
@@ -60,22 +61,7 @@ class FitPlan(NamedTuple):
     static: _Static
 
 
-def _register():
-    import jax
-
-    def flatten(p):
-        return (p.arrays, p.start, p.fixed, p.colour, p.seed_of, p.row), p.static
-
-    def unflatten(static, leaves):
-        return FitPlan(*leaves, static)
-
-    try:
-        jax.tree_util.register_pytree_node(FitPlan, flatten, unflatten)
-    except ValueError:
-        pass
-
-
-_register()
+register_static_tail(FitPlan, 1)
 
 
 def colouring(n: int, edges) -> np.ndarray:

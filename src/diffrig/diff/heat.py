@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import sparse
+from .pytrees import register_static_tail
 
 
 class HeatPlan(NamedTuple):
@@ -43,22 +44,7 @@ class HeatPlan(NamedTuple):
     n_joints: int
 
 
-def _register():
-    import jax
-
-    def flatten(p):
-        return tuple(p[:11]), (p.system, p.n_joints)
-
-    def unflatten(aux, leaves):
-        return HeatPlan(*leaves, *aux)
-
-    try:
-        jax.tree_util.register_pytree_node(HeatPlan, flatten, unflatten)
-    except ValueError:
-        pass
-
-
-_register()
+register_static_tail(HeatPlan, 2)
 
 
 def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *, heat: float = 3.0,

@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
+from .pytrees import register_static_tail
 
 SIDES = ("left_", "right_")
 # `motion.ik.leg_residuals`' weights (goal, floor, increment size): the polish there starts from the
@@ -49,22 +50,7 @@ class Clip(NamedTuple):
     legs: tuple  # ((hip, knee, ankle, toe, toe_end) per side)
 
 
-def _register():
-    import jax
-
-    def flatten(c):
-        return tuple(c[:9]), (c.parents, c.legs)
-
-    def unflatten(aux, leaves):
-        return Clip(*leaves, *aux)
-
-    try:
-        jax.tree_util.register_pytree_node(Clip, flatten, unflatten)
-    except ValueError:
-        pass
-
-
-_register()
+register_static_tail(Clip, 2)
 
 
 def _anchor_frames(mask: np.ndarray) -> np.ndarray:
