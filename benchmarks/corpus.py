@@ -69,3 +69,18 @@ def tuning(data: Path = DATA) -> list[Character]:
 
 def validation(data: Path = DATA) -> list[Character]:
     return [c for c in characters(data) if c.split == "validation"]
+
+
+def named(tuning_names, validation_names, need_rig: bool = False, data: Path = DATA):
+    """(tuning characters, validation characters) of these names, each checked to be of its split;
+    raises KeyError with the first name not in `data` (or, with need_rig, without its rig file)."""
+    by_name = {c.name: c for c in characters(data)}
+    for n in (*tuning_names, *validation_names):
+        c = by_name.get(n)
+        if c is None or not c.path.is_file() or (need_rig and c.rig is None):
+            raise KeyError(n)
+    out = []
+    for names, split in ((tuning_names, "tuning"), (validation_names, "validation")):
+        assert all(by_name[n].split == split for n in names), (split, names)
+        out.append([by_name[n] for n in names])
+    return tuple(out)

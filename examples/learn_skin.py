@@ -112,15 +112,13 @@ def main(argv=None) -> int:
 
     import corpus
 
-    by_name = {c.name: c for c in corpus.characters()}
-    for n in TUNING + VALIDATION:
-        if n not in by_name or by_name[n].rig is None or not by_name[n].path.is_file():
-            print(f"{n}: not in ../shared/data", file=sys.stderr)
-            return 2
-    assert all(by_name[n].split == "tuning" for n in TUNING)
-    assert all(by_name[n].split == "validation" for n in VALIDATION)
-    tuning = [Character(by_name[n]) for n in TUNING]
-    validation = [Character(by_name[n]) for n in VALIDATION]
+    try:
+        tuning, validation = corpus.named(TUNING, VALIDATION, need_rig=True)
+    except KeyError as missing:
+        print(f"{missing.args[0]}: not in ../shared/data", file=sys.stderr)
+        return 2
+    tuning = [Character(c) for c in tuning]
+    validation = [Character(c) for c in validation]
     theta = (jnp.zeros(len(PARTS)), jnp.zeros(()))
     start = theta
     print(f"set up in {time.perf_counter() - t0:.0f} s")
