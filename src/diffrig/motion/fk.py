@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import rotations
 from .rotations import euler_to_matrix as euler_to_matrix_np
 from .rotations import forward_kinematics_np
 from .rotations import matrix_to_quaternion as matrix_to_quaternion_np
@@ -32,36 +33,13 @@ __all__ = ["axis_angle_to_matrix", "bone_lengths", "euler_to_matrix", "euler_to_
 # ------------------------------------------------------------------------------------ rotations
 def quaternion_to_matrix(q: jax.Array) -> jax.Array:
     """(..., 3, 3) rotation matrices from quaternions (..., 4) in (x, y, z, w) order (normalised first)."""
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return rotations.quaternion_to_matrix(q, xp=jnp)
 
 
 def matrix_to_quaternion(r: jax.Array) -> jax.Array:
-    """Unit quaternions (..., 4), (x, y, z, w) with w >= 0, from rotation matrices (..., 3, 3).
-
-    Shepperd (1978): of the four algebraically equal formulas, use the one dividing by the largest of
-    4w^2, 4x^2, 4y^2, 4z^2 (branch-free: all four are computed and one is selected).
-    """
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    cand = jnp.stack([
-        jnp.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1],
-                   1 + m00 + m11 + m22], -1),
-        jnp.stack([1 + m00 - m11 - m22, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0],
-                   r[..., 2, 1] - r[..., 1, 2]], -1),
-        jnp.stack([r[..., 0, 1] + r[..., 1, 0], 1 - m00 + m11 - m22, r[..., 1, 2] + r[..., 2, 1],
-                   r[..., 0, 2] - r[..., 2, 0]], -1),
-        jnp.stack([r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], 1 - m00 - m11 + m22,
-                   r[..., 1, 0] - r[..., 0, 1]], -1),
-    ], -2)
-    pick = jnp.argmax(jnp.stack([m00 + m11 + m22, m00, m11, m22], -1), axis=-1)
-    q = jnp.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    return jnp.where(q[..., 3:] < 0, -q, q)
+    """Unit quaternions (..., 4), (x, y, z, w) with w >= 0, from rotation matrices (..., 3, 3)
+    (Shepperd 1978, `rotations.matrix_to_quaternion`)."""
+    return rotations.matrix_to_quaternion(r, xp=jnp)
 
 
 def quaternion_multiply(a: jax.Array, b: jax.Array) -> jax.Array:

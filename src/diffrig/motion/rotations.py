@@ -98,38 +98,40 @@ def matrix_to_euler(r, order: str) -> np.ndarray:
     return np.stack([a, b, c], axis=-1)
 
 
-def matrix_to_quaternion(r) -> np.ndarray:
+def matrix_to_quaternion(r, xp=np):
     """Unit quaternions (..., 4) in (x, y, z, w) order (as glTF) with w >= 0, from rotation matrices.
 
     Shepperd's method ("Quaternion from rotation matrix", J. Guidance and Control, 1978): use the
-    largest of w, x, y, z to divide, for stability.
+    largest of w, x, y, z to divide, for stability (branch-free: all four are computed, one is
+    kept). xp: the array module (numpy, or jax.numpy for `fk`'s traced version).
     """
-    r = np.asarray(r, np.float64)
+    r = np.asarray(r, np.float64) if xp is np else r
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    cand = np.stack([
-        np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1],
+    cand = xp.stack([
+        xp.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1],
                   1 + m00 + m11 + m22], -1),
-        np.stack([1 + m00 - m11 - m22, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0],
+        xp.stack([1 + m00 - m11 - m22, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0],
                   r[..., 2, 1] - r[..., 1, 2]], -1),
-        np.stack([r[..., 0, 1] + r[..., 1, 0], 1 - m00 + m11 - m22, r[..., 1, 2] + r[..., 2, 1],
+        xp.stack([r[..., 0, 1] + r[..., 1, 0], 1 - m00 + m11 - m22, r[..., 1, 2] + r[..., 2, 1],
                   r[..., 0, 2] - r[..., 2, 0]], -1),
-        np.stack([r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], 1 - m00 - m11 + m22,
+        xp.stack([r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], 1 - m00 - m11 + m22,
                   r[..., 1, 0] - r[..., 0, 1]], -1),
     ], -2)  # (..., 4 candidates, 4); candidate n has its largest entry at w, x, y, z respectively
-    pick = np.argmax(np.stack([m00 + m11 + m22, m00, m11, m22], -1), axis=-1)
-    q = np.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., 3:] < 0, -q, q)
+    pick = xp.argmax(xp.stack([m00 + m11 + m22, m00, m11, m22], -1), axis=-1)
+    q = xp.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
+    return xp.where(q[..., 3:] < 0, -q, q)
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
-    """(..., 3, 3) rotation matrices from quaternions (..., 4) in (x, y, z, w) order (normalised)."""
-    q = np.asarray(q, np.float64)
-    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+def quaternion_to_matrix(q, xp=np):
+    """(..., 3, 3) rotation matrices from quaternions (..., 4) in (x, y, z, w) order (normalised);
+    xp: the array module, as in `matrix_to_quaternion`."""
+    q = np.asarray(q, np.float64) if xp is np else q
+    x, y, z, w = xp.moveaxis(q / xp.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        xp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        xp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
 
 
