@@ -1,4 +1,5 @@
-"""Forward kinematics (JAX) against the numpy reference, known poses, and real clips."""
+"""Rotations and forward kinematics (the library's one implementation, traced by JAX and run in numpy)
+against the plain references of tests/reference.py, known poses, and real clips."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffrig.motion import fk
+from diffrig.motion import fk, rotations
 from diffrig.motion.bvh import Motion, read_bvh
 from diffrig.motion.names import map_clip
 
+import reference
 from conftest import shared_file
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
@@ -25,7 +27,8 @@ def clip(name: str) -> Motion:
 
 def random_rotations(rng, shape) -> np.ndarray:
     q = rng.normal(size=shape + (4,))
-    return fk.quaternion_to_matrix_np(q / np.linalg.norm(q, axis=-1, keepdims=True))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.reshape([reference.quaternion_matrix(x) for x in q.reshape(-1, 4)], shape + (3, 3))
 
 
 def random_tree(rng, n: int) -> tuple[int, ...]:
@@ -57,38 +60,67 @@ def fk_random(rng, rot=None):
 
 
 # ------------------------------------------------------------------------------------- rotations
-def test_quaternion_matrix_conversions_match_numpy():
+def test_quaternion_matrix_conversions_match_the_reference():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(200, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
+    want = np.stack([reference.quaternion_matrix(x) for x in q])
     r = np.asarray(jax.jit(fk.quaternion_to_matrix)(jnp.asarray(q)))
-    np.testing.assert_allclose(r, fk.quaternion_to_matrix_np(q), atol=1e-6)
+    np.testing.assert_allclose(r, want, atol=1e-6)
+    np.testing.assert_allclose(rotations.quaternion_to_matrix(q), want, atol=1e-12)
+    # back to the quaternion, up to its sign (the library returns w >= 0)
+    signed = q * np.where(q[:, 3:] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(rotations.matrix_to_quaternion(want), signed, atol=1e-9)
     back = np.asarray(jax.jit(fk.matrix_to_quaternion)(jnp.asarray(r)))
-    np.testing.assert_allclose(back, fk.matrix_to_quaternion_np(r), atol=1e-5)
+    np.testing.assert_allclose(back, signed, atol=1e-5)
     assert back.dtype == np.float32
     # composing quaternions is composing rotations
     a, b = jnp.asarray(q[:100]), jnp.asarray(q[100:])
     ab = jax.jit(lambda a, b: fk.quaternion_to_matrix(fk.quaternion_multiply(a, b)))(a, b)
-    np.testing.assert_allclose(ab, r[:100] @ r[100:], atol=1e-5)
+    np.testing.assert_allclose(ab, want[:100] @ want[100:], atol=1e-5)
 
 
-def test_euler_and_axis_angle_match_numpy():
-    ang = np.random.default_rng(2).uniform(-3, 3, (50, 3))
+def test_euler_and_axis_angle_match_the_reference():
+    rng = np.random.default_rng(2)
+    ang = rng.uniform(-3, 3, (50, 3))
+    want = np.stack([[reference.euler_matrix(a, o) for a in ang] for o in ORDERS])
     euler = jax.jit(lambda a: jnp.stack([fk.euler_to_matrix(a, o) for o in ORDERS]))
-    np.testing.assert_allclose(euler(jnp.asarray(ang)), np.stack([fk.euler_to_matrix_np(ang, o) for o in ORDERS]),
-                               atol=1e-5)
-    axes = jnp.asarray(np.repeat(np.eye(3), 50, axis=0))
-    r = jax.jit(fk.axis_angle_to_matrix)(axes, jnp.asarray(np.tile(ang[:, 0], 3)))
-    want = np.concatenate([fk.euler_to_matrix_np(ang[:, :1], a) for a in "XYZ"])
-    np.testing.assert_allclose(r, want, atol=1e-5)
+    np.testing.assert_allclose(euler(jnp.asarray(ang)), want, atol=1e-5)
+    np.testing.assert_allclose(np.stack([rotations.euler_to_matrix(ang, o) for o in ORDERS]), want, atol=1e-12)
+    for o in ORDERS:  # and back
+        np.testing.assert_allclose(rotations.euler_to_matrix(rotations.matrix_to_euler(want[0], o), o),
+                                   want[0], atol=1e-9)
+    axes = rng.normal(size=(50, 3)) * rng.uniform(0.1, 3.0, (50, 1))  # not unit: normalised first
+    want = np.stack([reference.axis_angle_matrix(a, t) for a, t in zip(axes, ang[:, 0])])
+    np.testing.assert_allclose(jax.jit(fk.axis_angle_to_matrix)(jnp.asarray(axes), jnp.asarray(ang[:, 0])),
+                               want, atol=1e-5)
+    np.testing.assert_allclose(rotations.axis_angle(axes, ang[:, 0]), want, atol=1e-12)
+
+
+def test_rotation_vectors_match_the_reference_and_are_smooth_at_zero():
+    from diffrig.motion.ik import rotvec_matrix
+
+    w = np.random.default_rng(3).normal(size=(40, 3))
+    w[:5] *= 1e-6  # below the small-angle branch's threshold
+    want = np.stack([reference.axis_angle_matrix(a, np.linalg.norm(a)) for a in w])
+    np.testing.assert_allclose(rotations.rotvec_matrix(w), want, atol=1e-12)
+    np.testing.assert_allclose(jax.jit(rotvec_matrix)(jnp.asarray(w)), want, atol=1e-5)
+    # d/dw of R(w) at 0 is the cross-product matrix of the unit vectors: finite, not NaN
+    d = np.asarray(jax.jacfwd(rotvec_matrix)(jnp.zeros(3)))
+    np.testing.assert_allclose(d[..., 2][1, 0], 1.0, atol=1e-6)
+    assert np.isfinite(d).all()
 
 
 # ------------------------------------------------------------------------------------ kinematics
-def test_jax_matches_numpy_on_random_poses():
+def test_forward_kinematics_matches_the_reference_on_random_poses():
     offsets, rot, root, x, g = fk_random(np.random.default_rng(4))
-    xn, gn = fk.forward_kinematics_np(TREE, offsets, rot, root)
-    np.testing.assert_allclose(x, xn, atol=1e-4)
+    want = [reference.forward_kinematics(TREE, offsets, rot[k], root[k]) for k in range(N_POSES)]
+    xn, gn = np.stack([w[0] for w in want]), np.stack([w[1] for w in want])
+    np.testing.assert_allclose(x, xn, atol=1e-4)  # JAX, float32
     np.testing.assert_allclose(g, gn, atol=1e-5)
+    x64, g64 = rotations.forward_kinematics(TREE, offsets, rot, root)  # numpy, float64
+    np.testing.assert_allclose(x64, xn, atol=1e-12)
+    np.testing.assert_allclose(g64, gn, atol=1e-12)
     assert x.shape == (N_POSES, N_JOINTS, 3) and g.shape == (N_POSES, N_JOINTS, 3, 3)
     assert x.dtype == np.float32
 
@@ -114,13 +146,13 @@ def test_elbow_bent_90_degrees():
     parents = (-1, 0, 1, 2)
     offsets = np.array([[0.0, 0, 0], [0.30, 0, 0], [0.25, 0, 0], [0.08, 0, 0]])
     rot = np.broadcast_to(np.eye(3), (4, 3, 3)).copy()
-    rot[1] = fk.euler_to_matrix_np(np.array([np.pi / 2]), "Z")   # elbow: +90 degrees about +Z
+    rot[1] = rotations.euler_to_matrix(np.array([np.pi / 2]), "Z")   # elbow: +90 degrees about +Z
     x, g = fk.forward_kinematics(parents, offsets, rot, jnp.zeros(3))
     # the forearm now points along +Y from the elbow
     np.testing.assert_allclose(x[2], [0.30, 0.25, 0.0], atol=1e-6)
     np.testing.assert_allclose(x[3], [0.30, 0.33, 0.0], atol=1e-6)
     # bending the shoulder by -90 degrees about Z as well swings the whole arm down
-    rot[0] = fk.euler_to_matrix_np(np.array([-np.pi / 2]), "Z")
+    rot[0] = rotations.euler_to_matrix(np.array([-np.pi / 2]), "Z")
     x, _ = fk.forward_kinematics(parents, offsets, rot, jnp.array([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(x[1], [1.0, 1.70, 3.0], atol=1e-6)
     np.testing.assert_allclose(x[2], [1.25, 1.70, 3.0], atol=1e-6)
@@ -135,7 +167,7 @@ def test_vmap_and_grad():
     tip = N_JOINTS - 1
     grad = np.asarray(jax.grad(lambda o: fk.forward_kinematics(TREE, o, rot[0], root[0])[0][tip, 1])(
         jnp.asarray(offsets)))
-    _, g = fk.forward_kinematics_np(TREE, offsets, rot[0])
+    _, g = reference.forward_kinematics(TREE, offsets, rot[0])
     path, k = set(), tip
     while k >= 0:
         path.add(k)
@@ -156,11 +188,15 @@ def posed(name: str):
 
 
 @pytest.mark.parametrize("name", ["cmu_01_01", "fair_zombie", "rokoko_jesse_dance"])
-def test_real_clip_jax_matches_numpy_and_keeps_bone_lengths(name):
+def test_real_clip_matches_the_reference_and_keeps_bone_lengths(name):
     m, sel, x, g = posed(name)
-    xn, gn = m.global_pose(sel)
-    np.testing.assert_allclose(x, xn, atol=1e-5)
-    np.testing.assert_allclose(g, gn, atol=1e-5)
+    frames = np.arange(m.n_frames)[sel][::10]
+    for k, f in enumerate(frames):
+        xr, gr = reference.forward_kinematics(m.parents, m.translations[f], m.rotations[f])
+        np.testing.assert_allclose(x[10 * k], xr, atol=1e-5)
+        np.testing.assert_allclose(g[10 * k], gr, atol=1e-5)
+    xn, _ = m.global_pose(sel)  # the numpy path the BVH reader uses
+    np.testing.assert_allclose(xn[::10], x[::10], atol=1e-5)
     lengths = np.asarray(fk.bone_lengths(m.parents, x))
     rest = np.linalg.norm(m.offsets[1:], axis=1)
     moving = [j - 1 for j in range(1, m.n_joints) if any(c.endswith("position") for c in m.channels[j])]

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_file
 
 from diffrig.motion import analytic_ik, ik, read_bvh, select_frames
-from diffrig.motion.rotations import forward_kinematics_np
+from diffrig.motion.rotations import forward_kinematics
 from diffrig.motion.retarget import Target, correspondence, transfer
 
 
@@ -24,7 +24,7 @@ def pose(target):
     m = select_frames(read_bvh(shared_file("bvh/cmu_131_01.bvh")), 300, 500)
     src_of, maps = correspondence(target, m)
     L, root, _ = transfer(target, m, src_of, maps)
-    x, G = forward_kinematics_np(target.parents, target.offsets, L, root)
+    x, G = forward_kinematics(target.parents, target.offsets, L, root)
     return L, root, x, G
 
 
@@ -43,7 +43,7 @@ def test_two_bone_reaches_its_goals_and_keeps_bone_lengths(target, pose):
     L2 = L.copy()
     for i, j in enumerate(leg[:4]):
         L2[:, j] = L2[:, j] @ D[:, i]
-    y, _ = forward_kinematics_np(target.parents, target.offsets, L2, root)
+    y, _ = forward_kinematics(target.parents, target.offsets, L2, root)
     reach = np.linalg.norm(goal - x[:, leg[0]], axis=1)
     length = analytic_ik.REACH * sum(np.linalg.norm(target.offsets[j]) for j in leg[1:3])
     ok = reach < length
@@ -67,7 +67,7 @@ def test_two_bone_turns_the_toe_end_up_to_the_floor(target, pose):
     L2 = L.copy()
     for i, j in enumerate(leg[:4]):
         L2[:, j] = L2[:, j] @ D[:, i]
-    y, _ = forward_kinematics_np(target.parents, target.offsets, L2, root)
+    y, _ = forward_kinematics(target.parents, target.offsets, L2, root)
     low = floor - np.linalg.norm(target.offsets[leg[4]]) < y[:, leg[3], 1]  # frames the toe can reach
     assert low.any()
     assert (y[low, leg[4], 1] >= floor - 1e-9 * target.height).all()

@@ -218,14 +218,14 @@ def test_a_pose_source_onto_a_t_pose_target(tmp_path, target, walk_results):
 def _animated_joints(glb_path, name: str) -> np.ndarray:
     """(F, J, 3) joint positions of one animation of a character.glb, in the file's frame."""
     from diffrig.export import read_glb
-    from diffrig.motion.rotations import forward_kinematics_np, quaternion_to_matrix
+    from diffrig.motion.rotations import forward_kinematics, quaternion_to_matrix
 
     g = read_glb(glb_path)
     (a,) = [a for a in g["animations"] if a.name == name]
     pos = np.asarray(g["positions"])
     par = np.asarray(g["parents"])
     offsets = pos - np.where(par[:, None] >= 0, pos[np.maximum(par, 0)], 0.0)
-    return forward_kinematics_np(tuple(g["parents"]), offsets, quaternion_to_matrix(a.rotations),
+    return forward_kinematics(tuple(g["parents"]), offsets, quaternion_to_matrix(a.rotations),
                                  a.root_translation)[0]
 
 

@@ -9,6 +9,7 @@ from conftest import shared_file
 
 import diffrig
 from diffrig.mesh import mesh_from_arrays
+from diffrig.motion.rotations import axis_angle
 from diffrig.skeleton import Skeleton, read_rignet, rignet_weights
 from diffrig.skin import metrics as MT
 from diffrig.skin import skin
@@ -106,7 +107,7 @@ def test_bar_of_two_bones_bends_correctly(bar):
     assert np.all(np.diff(means) <= 1e-3)
     # bend the middle joint 90° about Z: the far half follows rigidly, the near half stays
     R = np.stack([np.eye(3), np.eye(3), np.eye(3)])[None].copy()
-    R[0, 1] = MT.rotation_matrices(np.array([0, 0, 1.0]), np.pi / 2)
+    R[0, 1] = axis_angle(np.array([0, 0, 1.0]), np.pi / 2)
     T = MT.pose_transforms(sk.parents, sk.positions, R)
     vin = mesh.to_input(mesh.vertices)[mesh.input_to_vertex]
     posed = MT.linear_blend(vin, W, T)[0]
@@ -239,17 +240,27 @@ def test_fit_loss_gradient_wrt_joint_positions_matches_finite_differences(bar):
     assert np.abs(g - fd).max() <= 1e-5 * np.abs(fd).max() + 1e-9
 
 
-def test_numpy_and_jax_pose_transforms_agree(bar):
-    from diffrig.skin import fit as F
+def test_pose_transforms_rotate_each_joint_about_its_rest_position(bar):
+    """Against the joint-by-joint reference FK: T_j(v) = G_j (v - p_j) + x_j, in numpy and in JAX."""
+    import jax.numpy as jnp
+
+    import reference
 
     _, sk = bar
     rng = np.random.default_rng(3)
-    axes = rng.normal(size=(2, 3, 3))
-    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
-    R = MT.rotation_matrices(axes, rng.uniform(0, 1, size=(2, 3)))
+    R = axis_angle(rng.normal(size=(2, len(sk), 3)), rng.uniform(0, 1, size=(2, len(sk))))
+    offsets = sk.positions - np.where((np.array(sk.parents) >= 0)[:, None], sk.positions[list(
+        np.maximum(sk.parents, 0))], 0.0)
+    v = rng.normal(size=(5, 3))
     a = MT.pose_transforms(sk.parents, sk.positions, R)
-    b = np.asarray(F.pose_transforms(tuple(sk.parents), sk.positions.astype(np.float32), R.astype(np.float32)))
-    assert np.abs(a - b).max() < 1e-5
+    b = np.asarray(MT.pose_transforms(tuple(sk.parents), jnp.asarray(sk.positions, jnp.float32),
+                                      jnp.asarray(R, jnp.float32), xp=jnp))
+    for k in range(2):
+        x, G = reference.forward_kinematics(sk.parents, offsets, R[k])
+        for j in range(len(sk)):
+            want = (v - sk.positions[j]) @ G[j].T + x[j]
+            np.testing.assert_allclose(v @ a[k, j, :, :3].T + a[k, j, :, 3], want, atol=1e-12)
+            np.testing.assert_allclose(v @ b[k, j, :, :3].T + b[k, j, :, 3], want, atol=1e-5)
 
 
 def test_metrics_are_zero_for_equal_weights_and_rest_pose(bar):

@@ -13,8 +13,9 @@ import importlib
 
 from .bvh import BVHError, Motion, parse_bvh, read_bvh, resample, select_frames, write_bvh
 from .names import CONVENTIONS, MAIN, JointMap, map_clip, map_joints, split_side
-from .rotations import (euler_to_matrix, forward_kinematics_np, matrix_to_euler, matrix_to_quaternion,
-                        quaternion_to_matrix, slerp)
+from .rotations import (euler_to_matrix, matrix_to_euler, matrix_to_quaternion, quaternion_to_matrix,
+                        slerp)
+from .rotations import forward_kinematics as forward_kinematics_np  # numpy, float64; the JAX one below
 from .up_axis import UNIT_SCALES, BodyParts, Detection, body_parts, detect_up_and_units, to_project_frame
 
 _FK = ("forward_kinematics", "bone_lengths", "quaternion_multiply", "axis_angle_to_matrix")

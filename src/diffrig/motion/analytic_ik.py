@@ -107,10 +107,3 @@ def two_bone(x, G, goal, bend, aim=None, tip_floor=None):
                 Gt = Ra[low] @ Rh[low] @ Rk[low] @ G[low, 3]
                 D[low, 3] = _local(Gt, rotation_between(v, want_v))
     return D
-
-
-def rotvec_matrix_np(w) -> np.ndarray:
-    """Numpy Rodrigues for rotation vectors (..., 3)."""
-    th = np.linalg.norm(w, axis=-1)
-    axis = w / np.maximum(th, 1e-12)[..., None]
-    return axis_angle(axis, th)

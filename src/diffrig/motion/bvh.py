@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..skeleton import children_of
-from .rotations import (AXES, euler_to_matrix, forward_kinematics_np, matrix_to_euler, matrix_to_quaternion,
+from .rotations import (AXES, euler_to_matrix, forward_kinematics, matrix_to_euler, matrix_to_quaternion,
                         quaternion_to_matrix, slerp)
 from .up_axis import UNIT_SCALES, detect_up_and_units, to_project_frame
 
@@ -150,11 +150,11 @@ class Motion:
     def global_pose(self, frames=None):
         """Global positions (F', J, 3) and rotations (F', J, 3, 3) of the given frames (numpy FK)."""
         sel = slice(None) if frames is None else frames
-        return forward_kinematics_np(self.parents, self.translations[sel], self.rotations[sel])
+        return forward_kinematics(self.parents, self.translations[sel], self.rotations[sel])
 
     def rest_positions(self) -> np.ndarray:
         """(J, 3) global rest positions (all rotations zero, the root at its offset), metres."""
-        return forward_kinematics_np(self.parents, self.offsets, np.broadcast_to(
+        return forward_kinematics(self.parents, self.offsets, np.broadcast_to(
             np.eye(3), (self.n_joints, 3, 3)))[0]
 
     def reference_positions(self) -> np.ndarray:

@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import jaxlib
 import numpy as np
 
+from . import rotations
+
 GN_STEPS = 4
 GN_DAMPING = 1e-4
 CHUNK = 64  # frames × legs per compiled call (fixed, so no clip length compiles anew)
@@ -27,17 +29,8 @@ WEIGHTS = (10.0, 30.0, 0.3)  # goal, floor, increment size
 
 
 def rotvec_matrix(w):
-    """Rodrigues for rotation vectors (..., 3) in JAX, smooth at 0 (finite derivatives there)."""
-    th2 = jnp.sum(w * w, -1)[..., None, None]
-    small = th2 < 1e-8
-    safe = jnp.where(small, 1.0, th2)  # the branch not taken stays finite, and so do its derivatives
-    th = jnp.sqrt(safe)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
-    z = jnp.zeros_like(w[..., 0])
-    K = jnp.stack([jnp.stack([z, -w[..., 2], w[..., 1]], -1), jnp.stack([w[..., 2], z, -w[..., 0]], -1),
-                   jnp.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+    """`rotations.rotvec_matrix` in JAX: rotations of rotation vectors (..., 3), smooth at 0."""
+    return rotations.rotvec_matrix(w, xp=jnp)
 
 
 def leg_positions(y, args):

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from ..skeleton import humanoid
-from .rotations import forward_kinematics_np
+from .rotations import forward_kinematics
 from .up_axis import BodyParts, body_parts, detect_up_and_units
 
 SIDES = ("left", "right")
@@ -511,7 +511,7 @@ def map_joints(source_names, source_parents, source_offsets, template=None, user
     tree = _Tree.build(parents, source_offsets)
     parts = body_parts(parents)
     if positions is None:
-        positions = forward_kinematics_np(parents, source_offsets,
+        positions = forward_kinematics(parents, source_offsets,
                                           np.broadcast_to(np.eye(3), (len(names), 3, 3)))[0]
     positions = np.asarray(positions, np.float64)
     user = load_user_map(user_map)

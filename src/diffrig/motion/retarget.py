@@ -43,7 +43,7 @@ from . import contacts as C
 from .bvh import Motion
 from .contacts import detect
 from .names import map_clip, map_joints
-from .rotations import forward_kinematics_np, matrix_to_quaternion, rotation_between
+from .rotations import forward_kinematics, matrix_to_quaternion, rotation_between, rotvec_matrix
 
 FEET = ("left_ankle", "left_toe", "right_ankle", "right_toe")
 FLOOR_JOINTS = ("left_ankle", "left_toe", "left_toe_end", "right_ankle", "right_toe", "right_toe_end")
@@ -117,7 +117,7 @@ class Retargeted:
 
     def positions(self, target: Target) -> np.ndarray:
         """(F, J, 3) global joint positions (numpy forward kinematics)."""
-        return forward_kinematics_np(self.parents, target.offsets, self.rotations, self.root)[0]
+        return forward_kinematics(self.parents, target.offsets, self.rotations, self.root)[0]
 
     def to_animation(self, upright=None):
         """A `diffrig.export.Animation` (quaternions x, y, z, w; times from 0). upright: the
@@ -340,7 +340,7 @@ def _chain_length(target: Target, names) -> float:
 def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: bool = False, pose=None):
     """Step 3: feet held at their contacts, hands and feet on their scaled source paths, all above
     the floor. Returns refined (L, root, info)."""
-    fk = forward_kinematics_np
+    fk = forward_kinematics
     tgt, src = maps["target"], maps["source"]
     have = lambda n: n in tgt and src[n] is not None
     J = lambda n: target.names.index(tgt[n])
@@ -430,7 +430,7 @@ def solve_ik(target: Target, motion, maps: dict, L, root, planted, *, in_place: 
             y[rows] = ik.polish_legs({k: v[rows] for k, v in data.items()}, target.height)
             F = len(x)
             for n, lg in enumerate(full):
-                R = analytic_ik.rotvec_matrix_np(y[n * F:(n + 1) * F])
+                R = rotvec_matrix(y[n * F:(n + 1) * F])
                 for i, j in enumerate(lg["joints"][:4]):
                     L[:, j] = L[:, j] @ R[:, i]
     # what is still under the floor (a leg the clip does not map, a foot out of reach) lifts the root

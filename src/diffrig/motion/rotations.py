@@ -1,47 +1,66 @@
-"""Rotation maths and forward kinematics in numpy (no JAX): axis, axis-angle and Euler-angle rotations,
-the minimal rotation between two directions, matrix <-> quaternion conversions, slerp, and
-`forward_kinematics_np`.
+"""Rotation maths and forward kinematics: axis, axis-angle and Euler-angle rotations, the minimal
+rotation between two directions, matrix <-> quaternion conversions, slerp, forward kinematics.
 
-The one numpy implementation of each, used by the BVH reader and writer, the up-axis detection, the
-joint name maps, the retargeting and its IK, and the embedding's T-posed template; `fk.py` holds the JAX versions and re-exports
-these with a `_np` suffix. Conventions: column vectors, Euler angles in radians composed in the order
-written ("ZYX" means Rz @ Ry @ Rx), quaternions (x, y, z, w) as glTF stores them.
+The one implementation of each. Those that JAX traces too take the array module `xp` (numpy by
+default, float64; `fk.py` calls them with jax.numpy under jit), so this module never imports JAX.
+Conventions: column vectors, Euler angles in radians composed in the order written ("ZYX" means
+Rz @ Ry @ Rx), quaternions (x, y, z, w) as glTF stores them; a joint's global rotation is
+G_j = G_parent @ R_j and its position x_j = x_parent + G_parent @ t_j.
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
 AXES = "XYZ"
 
 
-def axis_rotation(axis: int, angle) -> np.ndarray:
+def _f64(a, xp):
+    """a as float64 numpy, or as it is for another array module (JAX keeps its own dtype)."""
+    return np.asarray(a, np.float64) if xp is np else xp.asarray(a)
+
+
+def axis_rotation(axis: int, angle, xp=np):
     """(..., 3, 3) rotation matrices about coordinate axis 0/1/2 by `angle` radians (right-handed)."""
-    angle = np.asarray(angle, np.float64)
-    c, s = np.cos(angle), np.sin(angle)
-    m = np.zeros(angle.shape + (3, 3))
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    m[..., axis, axis] = 1.0
-    m[..., i, i] = c
-    m[..., j, j] = c
-    m[..., i, j] = -s
-    m[..., j, i] = s
-    return m
+    angle = _f64(angle, xp)
+    c, s = xp.cos(angle), xp.sin(angle)
+    one, zero = xp.ones_like(c), xp.zeros_like(c)
+    rows = {0: [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+            1: [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+            2: [[c, -s, zero], [s, c, zero], [zero, zero, one]]}[axis]
+    return xp.stack([xp.stack(r, -1) for r in rows], -2)
 
 
-def _skew(v) -> np.ndarray:
+def _skew(v, xp=np):
     """(..., 3, 3) cross-product matrices of vectors (..., 3)."""
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    return K - np.swapaxes(K, -1, -2)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = xp.zeros_like(x)
+    return xp.stack([xp.stack([zero, -z, y], -1), xp.stack([z, zero, -x], -1),
+                     xp.stack([-y, x, zero], -1)], -2)
 
 
-def axis_angle(axis, angle) -> np.ndarray:
-    """(..., 3, 3) rotations by angle (...,) about unit axes (..., 3) (Rodrigues)."""
-    K = _skew(np.asarray(axis, np.float64))
-    angle = np.asarray(angle, np.float64)
-    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+def axis_angle(axis, angle, xp=np):
+    """(..., 3, 3) rotations by angle (...,) about axes (..., 3), normalised first (Rodrigues)."""
+    axis, angle = _f64(axis, xp), _f64(angle, xp)
+    K = _skew(axis / xp.maximum(xp.linalg.norm(axis, axis=-1, keepdims=True), 1e-12), xp)
+    s, c = xp.sin(angle)[..., None, None], xp.cos(angle)[..., None, None]
+    return xp.eye(3, dtype=K.dtype) + s * K + (1.0 - c) * (K @ K)
+
+
+def rotvec_matrix(w, xp=np):
+    """(..., 3, 3) rotations of rotation vectors w (..., 3) (Rodrigues), smooth at 0: finite
+    derivatives there when traced by JAX."""
+    w = _f64(w, xp)
+    th2 = (w * w).sum(-1)[..., None, None]
+    small = th2 < 1e-8
+    safe = xp.where(small, 1.0, th2)  # the branch not taken stays finite, and so do its derivatives
+    th = xp.sqrt(safe)
+    a = xp.where(small, 1.0 - th2 / 6.0, xp.sin(th) / th)
+    b = xp.where(small, 0.5 - th2 / 24.0, (1.0 - xp.cos(th)) / safe)
+    K = _skew(w, xp)
+    return xp.eye(3, dtype=K.dtype) + a * K + b * (K @ K)
 
 
 def rotation_between(a, b) -> np.ndarray:
@@ -64,15 +83,16 @@ def rotation_between(a, b) -> np.ndarray:
     return r
 
 
-def euler_to_matrix(angles, order: str) -> np.ndarray:
+def euler_to_matrix(angles, order: str, xp=np):
     """R = R_order[0](a0) @ R_order[1](a1) @ ... for angles (..., len(order)) in radians.
 
     `order` is a string of distinct axes, e.g. "ZYX" (the BVH channel order as listed).
     """
-    angles = np.asarray(angles, np.float64)
-    r = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
+    angles = _f64(angles, xp)
+    r = None
     for n, axis in enumerate(order.upper()):
-        r = r @ axis_rotation(AXES.index(axis), angles[..., n])
+        m = axis_rotation(AXES.index(axis), angles[..., n], xp)
+        r = m if r is None else r @ m
     return r
 
 
@@ -155,26 +175,63 @@ def slerp(q0, q1, t) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def forward_kinematics_np(parents, offsets, rotations, root_translation=None):
-    """Numpy forward kinematics: global positions (..., J, 3) and rotations (..., J, 3, 3).
+def levels(parents) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+    """The joints below the root grouped by depth: ((joints at depth 1, their parents), (depth 2...)).
 
-    parents: (J,) with -1 for the root and parents before children; offsets: (J, 3) or (..., J, 3)
-    local translations; rotations: (..., J, 3, 3) local rotations; root_translation: (..., 3) that
-    replaces offsets[0] (the root's position), or None. G_j = G_p R_j, x_j = x_p + G_p t_j.
+    parents: -1 for the root (joint 0), parents before children.
     """
-    rotations = np.asarray(rotations, np.float64)
-    batch = rotations.shape[:-3]
-    n = len(parents)
-    t = np.broadcast_to(np.asarray(offsets, np.float64), batch + (n, 3)).copy()
-    if root_translation is not None:
-        t[..., 0, :] = root_translation
-    g = np.empty(batch + (n, 3, 3))
-    x = np.empty(batch + (n, 3))
+    return _levels(tuple(int(p) for p in parents))
+
+
+@lru_cache(maxsize=64)
+def _levels(parents: tuple) -> tuple:
+    depth = [0] * len(parents)
     for j, p in enumerate(parents):
-        if p < 0:
-            g[..., j, :, :] = rotations[..., j, :, :]
-            x[..., j, :] = t[..., j, :]
-        else:
-            g[..., j, :, :] = g[..., p, :, :] @ rotations[..., j, :, :]
-            x[..., j, :] = x[..., p, :] + np.einsum("...ab,...b->...a", g[..., p, :, :], t[..., j, :])
+        if p >= 0:
+            if p >= j:
+                raise ValueError("forward_kinematics: parents must come before their children")
+            depth[j] = depth[p] + 1
+    out = []
+    for d in range(1, max(depth, default=0) + 1):
+        idx = tuple(j for j in range(len(parents)) if depth[j] == d)
+        out.append((idx, tuple(parents[j] for j in idx)))
+    return tuple(out)
+
+
+def _product(a, b, xp):
+    """Batched matrix products a @ b; traced, as sums of elementwise products (XLA's verifier
+    rejects the batched matmuls under vmap), in numpy as matmuls (several times faster)."""
+    return a @ b if xp is np else (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
+def _with(a, index, value, trailing: int, xp):
+    """a with a[..., index, (trailing axes)] = value: in place for numpy, a new array when traced."""
+    key = (Ellipsis, index) + (slice(None),) * trailing
+    if xp is np:
+        a[key] = value
+        return a
+    return a.at[key].set(value)
+
+
+def forward_kinematics(parents, offsets, rotations, root_translation=None, xp=np):
+    """Global joint positions (..., J, 3) and rotations (..., J, 3, 3) of a pose or a batch of them.
+
+    parents: (J,) ints, -1 for the root (joint 0), parents before children; offsets: (J, 3) or
+    (..., J, 3) local translations; rotations: (..., J, 3, 3) local rotations; root_translation:
+    (..., 3) that replaces offsets[..., 0, :] (the root's position), or None. The tree is walked one
+    depth level at a time (as many steps as it is deep when traced).
+    """
+    rot = _f64(rotations, xp)
+    batch, n = rot.shape[:-3], len(parents)
+    t = xp.broadcast_to(xp.asarray(offsets, dtype=rot.dtype), batch + (n, 3))
+    if root_translation is not None:
+        root = xp.broadcast_to(xp.asarray(root_translation, dtype=rot.dtype), batch + (3,))
+        t = xp.concatenate([root[..., None, :], t[..., 1:, :]], axis=-2)
+    g = rot.copy() if xp is np else rot  # filled level by level (the root's is its own)
+    x = np.array(t) if xp is np else t
+    for idx, par in levels(parents):
+        i, p = np.array(idx), np.array(par)
+        gp = g[..., p, :, :]
+        x = _with(x, i, x[..., p, :] + _product(gp, t[..., i, :, None], xp)[..., 0], 1, xp)
+        g = _with(g, i, _product(gp, rot[..., i, :, :], xp), 2, xp)
     return x, g

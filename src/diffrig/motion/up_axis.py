@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from .rotations import AXES, forward_kinematics_np
+from .rotations import AXES, forward_kinematics
 
 if TYPE_CHECKING:
     from .bvh import Motion
@@ -249,7 +249,7 @@ def detect_up_and_units(motion: Motion, up: str = "auto", units="auto") -> Detec
     """
     parts = body_parts(motion.parents)
     ident = np.broadcast_to(np.eye(3), (motion.n_joints, 3, 3))
-    rest_pos = forward_kinematics_np(motion.parents, motion.offsets, ident)[0]
+    rest_pos = forward_kinematics(motion.parents, motion.offsets, ident)[0]
     count = min(motion.n_frames, DETECTION_FRAMES)
     frames = np.unique(np.linspace(0, motion.n_frames - 1, count).astype(int)) if count else np.zeros(0, int)
     posed = motion.global_pose(frames)[0] if count else np.zeros((0, motion.n_joints, 3))

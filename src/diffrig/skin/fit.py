@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .metrics import pose_transforms
+
 INFLUENCES = 4
 PRUNE = 1e-3  # fitted weights below this are dropped before normalising
 
@@ -49,25 +51,6 @@ class FitOptions:
     solver: str = "lbfgs"  # or "newton": the minimum itself (`diffrig.diff.fit`), as differentiated there
 
 
-def pose_transforms(parents: tuple, positions, rotations):
-    """JAX: global transforms (k, J, 3, 4) of joints rotated about their rest positions (k, J, 3, 3).
-
-    Same convention as `metrics.pose_transforms` (numpy)."""
-    import jax.numpy as jnp
-
-    A, t = [], []
-    for j, par in enumerate(parents):
-        R = rotations[:, j]
-        local_t = positions[j] - R @ positions[j]
-        if par < 0:
-            A.append(R)
-            t.append(local_t)
-        else:
-            A.append(A[par] @ R)
-            t.append(jnp.einsum("kab,kb->ka", A[par], local_t) + t[par])
-    return jnp.concatenate([jnp.stack(A, 1), jnp.stack(t, 1)[..., None]], axis=-1)
-
-
 def loss(theta, args):
     """The fitting objective (see the module docstring). theta: (n, 4) logits.
 
@@ -85,7 +68,7 @@ def weight_loss(w, args):
     import jax.numpy as jnp
 
     v, cand = args["vertices"], args["candidates"]
-    T = pose_transforms(args["parents"], args["positions"], args["rotations"])  # (k, J, 3, 4)
+    T = pose_transforms(args["parents"], args["positions"], args["rotations"], xp=jnp)  # (k, J, 3, 4)
     Tc = T[:, cand]  # (k, n, 4, 3, 4)
     moved = jnp.einsum("kncab,nb->knca", Tc[..., :3], v) + Tc[..., 3]
     x = jnp.einsum("nc,knca->kna", w, moved)

@@ -10,34 +10,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..motion.rotations import axis_angle, forward_kinematics
+
 INFLUENCE = 0.01  # a weight above this counts as an influence
 
 
-def rotation_matrices(axes, angles) -> np.ndarray:
-    """Rodrigues: (..., 3) unit axes and (...) angles → (..., 3, 3)."""
-    a = np.asarray(axes, dtype=np.float64)
-    t = np.asarray(angles, dtype=np.float64)[..., None, None]
-    K = np.zeros(a.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
-    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * (K @ K)
-
-
-def pose_transforms(parents, positions, rotations) -> np.ndarray:
-    """Global transforms (k, J, 3, 4) of joints each rotated about its rest position by (k, J, 3, 3)."""
-    p = np.asarray(positions, dtype=np.float64)
-    R = np.asarray(rotations, dtype=np.float64)
-    k, J = R.shape[:2]
-    A = np.empty((k, J, 3, 3))
-    t = np.empty((k, J, 3))
-    for j, par in enumerate(parents):
-        local_t = p[j] - R[:, j] @ p[j]  # rotate about the rest position
-        if par < 0:
-            A[:, j], t[:, j] = R[:, j], local_t
-        else:
-            A[:, j] = A[:, par] @ R[:, j]
-            t[:, j] = np.einsum("kab,kb->ka", A[:, par], local_t) + t[:, par]
-    return np.concatenate([A, t[..., None]], axis=-1)
+def pose_transforms(parents, positions, rotations, xp=np):
+    """Global transforms (k, J, 3, 4) of joints each rotated about its rest position by (k, J, 3, 3):
+    T_j(v) = G_j (v - p_j) + x_j with (x, G) the forward kinematics of the rest offsets.
+    xp: the array module (jax.numpy for the skin fit's loss)."""
+    p = np.asarray(positions, np.float64) if xp is np else positions
+    par = np.array([q if q >= 0 else j for j, q in enumerate(parents)])
+    offsets = p - xp.where((np.array(parents) >= 0)[:, None], p[par], 0.0)
+    x, G = forward_kinematics(tuple(int(q) for q in parents), offsets, rotations, xp=xp)
+    t = x - (G * p[..., None, :]).sum(-1)
+    return xp.concatenate([G, t[..., None]], axis=-1)
 
 
 def random_rotations(n_poses: int, n_joints: int, max_angle_deg: float = 40.0, seed: int = 0) -> np.ndarray:
@@ -46,7 +33,7 @@ def random_rotations(n_poses: int, n_joints: int, max_angle_deg: float = 40.0, s
     axes = rng.normal(size=(n_poses, n_joints, 3))
     axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
     angles = np.radians(max_angle_deg) * rng.uniform(size=(n_poses, n_joints))
-    return rotation_matrices(axes, angles)
+    return axis_angle(axes, angles)
 
 
 def random_poses(parents, positions, n_poses: int = 20, max_angle_deg: float = 40.0,
