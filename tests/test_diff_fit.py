@@ -83,7 +83,8 @@ def test_gradient_through_the_fit(setup):
 def test_vmap_and_jit(setup):
     """`fit.fitted` under jax.jit(jax.vmap(...)) over a batch of joint sets gives each set's weights
     as one call at a time does, to the float32 solve's resolution (its optimality residual at 1e-3
-    of the start's leaves the weights to ~1e-4); the sets' weights differ by far more."""
+    of the start's leaves the weights to ~1e-4, and a weight within ~1e-3 of its simplex's face may
+    be dropped by one active set and kept by the other); the sets' weights differ by far more."""
     import jax
     import jax.numpy as jnp
 
@@ -94,5 +95,5 @@ def test_vmap_and_jit(setup):
     batched = np.asarray(jax.jit(jax.vmap(one_set, in_axes=(0, None)))(joints, p))
     single = jax.jit(one_set)
     one = np.stack([np.asarray(single(j, p)) for j in joints])
-    np.testing.assert_allclose(batched, one, atol=1e-3)
+    np.testing.assert_allclose(batched, one, atol=2e-3)
     assert np.abs(one[0] - one[1]).max() > 1e-2
