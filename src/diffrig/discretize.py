@@ -18,11 +18,13 @@ ray-parity inside test, the bulk of its run time, which fails on open or multi-p
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from .geometry import SurfaceQueries, surface_queries
+from .mesh import edge_topology, sorted_rows, unique_rows
 
 
 @dataclass(frozen=True)
@@ -123,8 +125,6 @@ def depth_band(vertices: np.ndarray, faces: np.ndarray, resolution: int = 128, m
     with an inside point (its nearest inside point is the cell's diagonal), so trilinear reads of
     the first grid are exact wherever a cell has an inside corner; in the other cells every corner
     reads ≤ 0 in both grids."""
-    from .mesh import edge_topology
-
     lo, hi = vertices.min(0), vertices.max(0)
     h = float((hi - lo).max()) / resolution
     shape = tuple(int(n) for n in np.ceil((hi - lo) / h).astype(int) + 1 + 2 * margin)
@@ -167,8 +167,6 @@ def worker():
     (`refine.start`). Its tasks never wait on each other."""
     global _WORKER
     if _WORKER is None:
-        from concurrent.futures import ThreadPoolExecutor
-
         _WORKER = ThreadPoolExecutor(1, thread_name_prefix="diffrig-worker")
     return _WORKER
 
@@ -382,8 +380,6 @@ def sphere_graph(centers: np.ndarray, radii: np.ndarray, grid: Grid, n_samples: 
     resting on the hip are not joined through the air between them).
     """
     from scipy.spatial import Delaunay, cKDTree
-
-    from .mesh import sorted_rows, unique_rows
 
     n = len(centers)
     tree = cKDTree(centers)

@@ -8,6 +8,7 @@ OUTDIR/rig.json, weights.npz and character.glb.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import time
 from contextlib import contextmanager
@@ -15,12 +16,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import discretize as disc_mod
+from . import embed as embed_mod
+from . import refine as refine_mod
 from .humanoid_check import arm_score, toe_height
 from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
 from .mesh import Mesh, MeshError, load_mesh
 from .orientation import HEAD_DOUBT, orientation_rotation, settle_head, turned
-from .skeleton import LANDMARKS, Skeleton, humanoid
+from .skeleton import LANDMARKS, Skeleton, humanoid, read_rignet
 from .tilt import level
 
 RIG_FORMAT = "diffrig-rig/1"
@@ -105,9 +109,6 @@ def embedded(mesh, template: Skeleton | None = None, *, fix_orientation: bool | 
     embed, settle the orientation, the second tries. Returns (mesh, discretization, embedding,
     the template embedded); `timings` (a dict) gets each stage's seconds; `progress` as `rig`'s.
     Raises MeshError / RigError with one-line messages."""
-    from . import discretize as disc_mod
-    from . import embed as embed_mod
-
     template = humanoid() if template is None else template
     timings = {} if timings is None else timings
     with _timed(timings, "load", progress):
@@ -175,8 +176,6 @@ def rig(mesh, template: Skeleton | None = None, *, fix_orientation: bool | None 
                       *humanoid_doubts(m.vertices, template.names, e.positions)]
     ops = None  # bone heat's skeleton-free part, made while the refinement solves
     if refine:
-        from . import refine as refine_mod
-
         with _timed(timings, "refine", progress):
             job = refine_mod.start(d, posed, positions, m.vertices, m.faces, solver=solver)
             if skin not in (None, "nearest"):  # the solve waits without the GIL meanwhile; this
@@ -216,9 +215,6 @@ def _second_tries(m: Mesh, d, e, template: Skeleton):
     body up to APART_GAP; then the template with its arms level (`embed.arms_raised`), for arms
     held out that the A-pose template passes over. Returns (discretization, embedding, the
     template embedded)."""
-    from . import discretize as disc_mod
-    from . import embed as embed_mod
-
     best = (d, e, template, _quality(template.names, e, m.vertices))
     if best[3][:3] == (True, True, True):
         return d, e, template
@@ -240,9 +236,6 @@ def _settle_orientation(m: Mesh, d, e, template: Skeleton, resolution: int):
     (`embed.upside_down`): a mesh standing on its head is turned over; one lying down that the
     test kept in the file's frame is tried in the frame it guessed. Returns (mesh, its
     discretization, its embedding), unchanged where the embedding cannot tell either."""
-    from . import discretize as disc_mod
-    from . import embed as embed_mod
-
     o = m.report.orientation if m.report else None
     if o is None:
         return m, d, e
@@ -272,7 +265,7 @@ def _skin(m: Mesh, sk: Skeleton, positions, method, timings, diag, progress, dis
           operators=None):
     if method is None:
         return None
-    from . import skin as skin_mod
+    from . import skin as skin_mod  # scipy's solvers: loaded where a rig is skinned
 
     with _timed(timings, "skin", progress):  # (reading disc.grid may wait for its far field)
         w = skin_mod.skin(m, sk, method, positions=positions, grid=None if disc is None else disc.grid,
@@ -303,8 +296,6 @@ def skin_rig(mesh, skeleton: Skeleton, *, method: str = DEFAULT_SKIN, fix_orient
 def load_skeleton(path) -> Skeleton:
     """A skeleton from a RigNet rig (`*_rig.txt`: joints, root, hier lines), a diffrig rig.json, or a
     template JSON (`Skeleton.to_dict` format). Raises ValueError with a one-line message."""
-    import json
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
@@ -321,8 +312,6 @@ def load_skeleton(path) -> Skeleton:
             raise ValueError(f"{path}: skeleton JSON is missing key {exc}") from None
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path}: bad skeleton ({str(exc).splitlines()[0]})") from None
-    from .skeleton import read_rignet
-
     try:
         return read_rignet(path)[0]
     except UnicodeDecodeError:
@@ -346,8 +335,6 @@ def _atomic(path: str, write) -> str:
 
 def write_rig_json(r: Rig, outdir) -> str:
     """Write OUTDIR/rig.json atomically (temporary name, then rename). Returns the path."""
-    import json
-
     os.makedirs(outdir, exist_ok=True)
 
     def write(tmp):
@@ -380,7 +367,7 @@ def write_weights(r: Rig, outdir) -> str:
 def write_glb(r: Rig, outdir, animations=()) -> str:
     """OUTDIR/character.glb: the welded mesh in bind pose (input coordinates), the skeleton as a
     node hierarchy, ≤ 4 influences per vertex, and the given `diffrig.export.Animation` clips."""
-    from .export import write_glb as _write
+    from .export import write_glb as _write  # pygltflib: loaded where a glb is written
 
     w = r.weights
     idx, val = w.top(4)
@@ -420,6 +407,7 @@ def animate(outdir, clips, *, user_map=None, in_place: bool = False, frames=None
     detected by default.
     Raises ValueError (BVHError, a bad map, no character) with one-line messages. Returns, per
     clip, what was done (frames, fps, mapping, timings)."""
+    # the motion stage's modules, loaded where clips are retargeted (not by `rig`)
     from .export import add_animations, read_glb
     from .motion import read_bvh, resample, select_frames, write_bvh
     from .motion.retarget import Target, retarget

@@ -13,9 +13,11 @@ numpy; `diffrig.diff.joints` is the same `apply` in JAX after the refinement's s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from ..geometry import plane_cut, surface_queries, winding
 
 # Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
 # and CesiumMan are held out). Knees, elbows and ankles: the ground-truth joint relative to the
@@ -149,8 +151,6 @@ def apply(x0, cal: Calibration, xp=np):
 def enclosing_edges(vertices, faces, point, normal):
     """The crossed edges' corners (m, 2, 2, 3) of the shortest loop of the plane section through
     `point` that winds around it (`geometry.enclosing_section`'s loop), or None."""
-    from ..geometry import plane_cut, winding
-
     point = np.asarray(point, np.float64)
     cut = plane_cut(vertices, faces, point, normal)
     if cut is None:
@@ -196,8 +196,6 @@ def planned(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_O
             chords: dict = ON_CHORD) -> tuple:
     """(`plan`'s Calibration, the calibrated joints): the joints as `apply` computes them (the same
     steps in the same order, found while planning)."""
-    from ..mesh import surface_queries
-
     x0 = np.asarray(positions, np.float64)
     height = float(np.ptp(np.asarray(vertices)[:, 1]))
     names = set(sk.names)
@@ -268,6 +266,4 @@ def planned(positions, sk, vertices, faces, depth_at, sections: dict = SECTION_O
 
 
 def _scaled(move: Move, p, step, depth_at) -> Move:
-    from dataclasses import replace
-
     return replace(move, scale=_inside_scale(p, step, depth_at))

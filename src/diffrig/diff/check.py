@@ -9,7 +9,15 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from . import fit as F
+from . import heat as H
+from . import joints as J
+from . import retarget as R
+from . import sparse
 
 DIRECTIONS = 3
 # The refinement's smooth regime: its medial term reads a trilinear field whose kinks the refined
@@ -22,8 +30,6 @@ TIGHT = dict(max_steps=400, rtol=1e-11, atol=1e-13)
 def float64():
     """JAX in float64 for the block, process-wide (callbacks run on other threads, which the
     thread-local `jax.enable_x64` does not reach), restored after."""
-    import jax
-
     before = bool(jax.config.jax_enable_x64)
     jax.config.update("jax_enable_x64", True)
     try:
@@ -61,11 +67,6 @@ def joints_check(problem, *, wrong: bool = False, eps: float = 1e-5) -> dict:
     """(a): the joints `rig()` returns w.r.t. the template positions, through the refinement's
     implicit adjoint and the calibration. wrong: the calibration's own derivative left out (the
     gradient of `refine.solve` alone, the issue's bug)."""
-    import jax
-    import jax.numpy as jnp
-
-    from . import joints as J
-
     with float64():
         params, data = J.fields(problem, np.float64)
         params = params._replace(**{k: jnp.float64(v) for k, v in SMOOTH_WEIGHTS.items()})
@@ -88,12 +89,6 @@ def heat_check(vertices, faces, skeleton, joints, depth_at, tolerance, *, wrong:
                eps: float = 1e-6) -> dict:
     """(b): bone-heat weights w.r.t. the joint positions, through the sparse solve's adjoint.
     wrong: the adjoint solve replaced by the identity (λ = ḡ)."""
-    import jax
-    import jax.numpy as jnp
-
-    from . import heat as H
-    from . import sparse
-
     with float64():
         p = H.plan(vertices, faces, skeleton.parents, joints, skeleton.names, depth_at, tolerance)
         x = jnp.asarray(joints, jnp.float64)
@@ -113,11 +108,6 @@ def heat_check(vertices, faces, skeleton, joints, depth_at, tolerance, *, wrong:
 def retarget_check(target, motion, *, frames=slice(0, 90), wrong: bool = False, eps: float = 1e-5) -> dict:
     """(c): foot sliding of the retargeted clip w.r.t. the character's leg length s (the legs scaled
     about the hips), through the IK's implicit adjoint. wrong: the IK's solution held constant."""
-    import jax
-    import jax.numpy as jnp
-
-    from . import retarget as R
-
     with float64():
         clip = R.prepare(target, motion, frames)
         base = jnp.asarray(target.positions, jnp.float64)
@@ -145,11 +135,6 @@ def fit_check(vertices, faces, skeleton, joints, heat_w, *, wrt=("positions",), 
     minimum at `joints` (the same minimum in a few Newton steps; the start is not differentiated).
     Also the deliberately wrong gradient of the same program: the adjoint's solve with the Hessian
     replaced by the identity (λ = z̄), against the same differences ('wrong_error')."""
-    import jax
-    import jax.numpy as jnp
-
-    from . import fit as F
-
     with float64():
         p = F.plan(vertices, faces, skeleton.parents, joints, heat_w, options=options, dtype=np.float64)
         at = {"positions": jnp.asarray(joints, jnp.float64), "heat": p.arrays["heat"],

@@ -26,9 +26,14 @@ from __future__ import annotations
 import itertools
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 from ..skin import fit as skin_fit
+from ..skin.bones import skin_bones
 from .pytrees import register_static_tail
 
 DIFFERENTIABLE = ("positions", "heat", "lambdas")
@@ -67,8 +72,6 @@ register_static_tail(FitPlan, 1)
 def colouring(n: int, edges) -> np.ndarray:
     """(n,) colours such that vertices within two edges of each other differ (greedy, in order): one
     Hessian-vector product per colour then reads each vertex's block column unmixed."""
-    import scipy.sparse as sp
-
     e = np.asarray(edges, np.int64)
     A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     A = (A + sp.identity(n)).tocsr()
@@ -85,11 +88,6 @@ def colouring(n: int, edges) -> np.ndarray:
 def plan(vertices, faces, parents, joints, heat_w, bones=None, options=None, dtype=np.float32) -> FitPlan:
     """The discrete part of the fit at `joints` (the mesh's frame) and `heat_w` (n, J), as
     `skin.fit.fit_weights` decides it (candidates, poses, edges, start), and the Hessian's colouring."""
-    import jax.numpy as jnp
-    import scipy.sparse as sp
-
-    from ..skin.bones import skin_bones
-
     opts = options or skin_fit.FitOptions()
     heat_w = np.asarray(heat_w, np.float64)
     if bones is None:
@@ -117,8 +115,6 @@ def plan(vertices, faces, parents, joints, heat_w, bones=None, options=None, dty
 
 def on_simplex(z, pin):
     """Weights (n, 4) from z (n, 4): each vertex's pinned entry (pin, one-hot) is one less the others."""
-    import jax.numpy as jnp
-
     rest = jnp.where(pin, 0.0, z)
     return jnp.where(pin, 1.0 - rest.sum(axis=1, keepdims=True), rest)
 
@@ -134,18 +130,12 @@ def _objective(static):
 
 def pinned(w):
     """(n, 4) one-hot: each vertex's largest weight, the one its others determine."""
-    import jax
-    import jax.numpy as jnp
-
     return jax.nn.one_hot(jnp.argmax(w, axis=1), w.shape[1], dtype=bool)
 
 
 def hessian_values(w, pin, arrays, p: FitPlan):
     """The Hessian of the loss in the unpinned weights at w on the plan's pattern (nnz,): one
     Hessian-vector product per colour and slot."""
-    import jax
-    import jax.numpy as jnp
-
     fn = _objective(p.static)
     _, hvp = jax.linearize(lambda z: jax.grad(fn)(z, pin, arrays), w)
     k = w.shape[1]
@@ -161,8 +151,6 @@ def hessian_values(w, pin, arrays, p: FitPlan):
 
 def _diagonal(values, p: FitPlan):
     """The Hessian's diagonal (n·4,) from its values on the pattern."""
-    import jax.numpy as jnp
-
     on = p.static.diagonal
     return jnp.zeros(p.static.size, values.dtype).at[p.static.rows[on]].set(values[on])
 
@@ -170,9 +158,6 @@ def _diagonal(values, p: FitPlan):
 def _solve_numpy(static, values, free_mask, damping, rhs):
     """x with (H + μI) x = rhs on the free entries (x = 0 elsewhere): H from `values` on the pattern,
     SuperLU."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
-
     keep = np.asarray(free_mask, bool)
     vals = np.where(keep[static.rows] & keep[static.cols], np.asarray(values, np.float64), 0.0)
     diag = np.where(keep, float(damping), 1.0)
@@ -187,8 +172,6 @@ def _solve_numpy(static, values, free_mask, damping, rhs):
 
 def _solve(static, values, free_mask, damping, rhs):
     """`_solve_numpy` in a callback (sequential under vmap)."""
-    import jax
-
     return jax.pure_callback(lambda *a: _solve_numpy(static, *a), jax.ShapeDtypeStruct(rhs.shape, rhs.dtype),
                              values, free_mask, damping, rhs, vmap_method="sequential")
 
@@ -200,8 +183,6 @@ def _adjoint_numpy(static, values, free_mask, rhs):
 
 def _adjoint_solve(static, values, free_mask, rhs):
     """`_adjoint_numpy` in a callback, looked up when it runs (the check swaps in a wrong one)."""
-    import jax
-
     return jax.pure_callback(lambda *a: _adjoint_numpy(static, *a), jax.ShapeDtypeStruct(rhs.shape, rhs.dtype),
                              values, free_mask, rhs, vmap_method="sequential")
 
@@ -209,8 +190,6 @@ def _adjoint_solve(static, values, free_mask, rhs):
 def residual(w, g, pin, fixed):
     """The first-order optimality residual (n, 4) on the simplex: w − max(w − g, 0) for the unpinned
     weights (g in the unpinned coordinates): g where a weight is inside, min(w, g) at its bound."""
-    import jax.numpy as jnp
-
     return jnp.where(pin | fixed, 0.0, w - jnp.maximum(w - g, 0.0))
 
 
@@ -222,9 +201,6 @@ def newton(w, arrays, p: FitPlan, *, max_steps: int = 50, rtol: float | None = N
     step is projected onto w ≥ 0 and halved until the loss falls enough (Armijo). Converged: the
     optimality residual is under rtol × its value at the plan's start (the problem's own scale,
     wherever w starts); the solve also ends where no step lowers the loss (the float's floor)."""
-    import jax
-    import jax.numpy as jnp
-
     fn = _objective(p.static)
     if rtol is None:
         rtol = 1e-10 if w.dtype == jnp.float64 else 1e-3
@@ -301,9 +277,6 @@ def _minimiser(static, max_steps: int, rtol):
     key = (static.key, max_steps, rtol)
     if key in _FNS:
         return _FNS[key]
-    import jax
-    import jax.numpy as jnp
-
     fn = _objective(static)
 
     @jax.custom_vjp
@@ -335,9 +308,6 @@ def _minimiser(static, max_steps: int, rtol):
 
 def _zero_cotangent(a):
     """The zero cotangent of an input that the fit does not differentiate (float0 for integers)."""
-    import jax
-    import jax.numpy as jnp
-
     if jnp.issubdtype(a.dtype, jnp.inexact):
         return jnp.zeros_like(a)
     return np.zeros(a.shape, jax.dtypes.float0)
@@ -346,8 +316,6 @@ def _zero_cotangent(a):
 def weights(w, p: FitPlan):
     """(n, J) weights from the candidates' (n, 4): weights under PRUNE dropped, rows renormalised
     and scattered to the joints (`skin.fit.fit_weights`'s output)."""
-    import jax.numpy as jnp
-
     w = jnp.where(w < skin_fit.PRUNE, 0.0, w)
     w = w / w.sum(axis=1, keepdims=True)
     n, J = p.arrays["heat"].shape

@@ -16,8 +16,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
+from ..skin.bones import skin_bones
+from ..skin.heat import heat_operators, nearest_bone_weights, visible_bones
 from . import sparse
 from .pytrees import register_static_tail
 
@@ -52,9 +55,6 @@ def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *,
     """The discrete part of bone heat at `joints` (n_joints, 3; the mesh's frame), as
     `skin.heat.bone_heat` decides it (nearest and tied candidates, visibility, components that no
     bone sees heated by their nearest bones, isolated vertices)."""
-    from ..skin.bones import skin_bones
-    from ..skin.heat import heat_operators, nearest_bone_weights, visible_bones
-
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     pos = np.asarray(joints, np.float64)
@@ -79,8 +79,6 @@ def plan(vertices, faces, parents, joints, names, depth_at, tolerance: float, *,
 
 def _segment_distance(p, a, b):
     """|p − closest point of segment a → b| for broadcast (..., 3) arrays."""
-    import jax.numpy as jnp
-
     ab = b - a
     ll = (ab * ab).sum(-1)
     long = ll > 1e-20  # a zero-length segment (a leaf without extension) is its point; both where
@@ -93,8 +91,6 @@ def system(joints, p: HeatPlan, heat=3.0, bone_scale=1.0):
     """(diagonal (n,), right-hand sides B (n, n_joints)) of the heat system at `joints`. heat: c, a
     scalar or one per joint (the heat its bones give); bone_scale: each segment scaled about its
     midpoint (1: joint to joint)."""
-    import jax.numpy as jnp
-
     start = joints[p.seg_a]
     end = jnp.where((p.seg_b < 0)[:, None], start + p.tip, joints[jnp.maximum(p.seg_b, 0)])
     mid, half = 0.5 * (start + end), 0.5 * bone_scale * (end - start)
@@ -115,8 +111,6 @@ def system(joints, p: HeatPlan, heat=3.0, bone_scale=1.0):
 
 def normalise(w):
     """`skin.heat.normalise` in JAX: clip to [0, 1], drop values ≤ 1e-8, rows to sum 1."""
-    import jax.numpy as jnp
-
     w = jnp.clip(w, 0.0, 1.0)
     w = jnp.where(w <= 1e-8, 0.0, w)
     s = w.sum(axis=1, keepdims=True)

@@ -14,18 +14,19 @@ the parameters keeps the plan, as it is for the medial field's trilinear cells.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from .. import pipeline, refine
 from . import calibration as cal_mod
-from .. import refine
 
 
 def _register():
     """Calibration as a pytree: the section edges' corners are leaves, the moves' structure static."""
-    import jax
-
     def flatten(cal):
         leaves = tuple(m.ends for m in cal.moves if m.ends is not None)
         shells = tuple(m if m.ends is None else _shell(m) for m in cal.moves)
@@ -44,14 +45,10 @@ def _register():
 
 
 def _shell(m):
-    from dataclasses import replace
-
     return replace(m, ends="leaf")
 
 
 def _fill(m, ends):
-    from dataclasses import replace
-
     return replace(m, ends=ends)
 
 
@@ -74,8 +71,6 @@ class Problem(NamedTuple):
 def problem(mesh, template=None) -> Problem:
     """The stages before the refinement on `mesh` (a path or a `diffrig.Mesh`), as `diffrig.rig` runs
     them by default (its levelling, orientation and second tries included)."""
-    from .. import pipeline
-
     m, d, e, posed = pipeline.embedded(mesh, template)
     return Problem(d, posed, np.asarray(e.positions, np.float64), m.vertices, m.faces, m)
 
@@ -83,9 +78,6 @@ def problem(mesh, template=None) -> Problem:
 def fields(p: Problem, dtype=np.float32):
     """(RefineParams with the default weights, RefineData) of the problem, as JAX arrays of `dtype`
     (float64 for gradient checks; integer fields stay int32)."""
-    import jax
-    import jax.numpy as jnp
-
     params, data = refine.build(p.disc, p.skeleton, p.initial, p.vertices, p.faces)
     cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
     return jax.tree_util.tree_map(cast, params), jax.tree_util.tree_map(cast, data)
@@ -104,15 +96,11 @@ def calibration(params, data, p: Problem, **solve) -> cal_mod.Calibration:
     x = np.asarray(refined(params, data, **solve), np.float64)
     cal = cal_mod.plan(x, p.skeleton, p.vertices, p.faces, p.disc.grid.depth_at)
     dtype = np.asarray(data.anchor).dtype
-    import jax
-
     return jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), cal)
 
 
 def calibrated(x, cal: cal_mod.Calibration):
     """The calibration (`calibration.apply`) of refined joints x (n, 3) in JAX."""
-    import jax.numpy as jnp
-
     return cal_mod.apply(x, cal, jnp)
 
 

@@ -19,9 +19,16 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
+from ..motion import retarget as rt
+from ..motion.contacts import hold_weights, intervals
+from ..motion.fk import forward_kinematics
 from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
+from ..motion.ik import leg_residuals
 from .pytrees import register_static_tail
 
 SIDES = ("left_", "right_")
@@ -55,8 +62,6 @@ register_static_tail(Clip, 2)
 
 def _anchor_frames(mask: np.ndarray) -> np.ndarray:
     """(F,) for each frame the first frame of the nearest contact (itself where there is none)."""
-    from ..motion.contacts import intervals
-
     F = len(mask)
     out = np.arange(F)
     spans = intervals(mask)
@@ -71,9 +76,6 @@ def _anchor_frames(mask: np.ndarray) -> np.ndarray:
 
 def prepare(target, motion, frames: slice | None = None, dtype=np.float64) -> Clip:
     """The clip's parts that retargeting holds fixed, for `target` (a `motion.retarget.Target`)."""
-    from ..motion import retarget as rt
-    from ..motion.contacts import hold_weights
-
     src_of, maps = rt.correspondence(target, motion)
     pose = motion.global_pose()
     L, _, info = rt.transfer(target, motion, src_of, maps, pose=pose)
@@ -100,16 +102,12 @@ def prepare(target, motion, frames: slice | None = None, dtype=np.float64) -> Cl
 
 def _offsets(joints, parents):
     """(J, 3) bone offsets of joints (J, 3): each joint from its parent, the root's position for it."""
-    import jax.numpy as jnp
-
     par = np.maximum(np.asarray(parents), 0)
     return jnp.where((np.asarray(parents) >= 0)[:, None], joints - joints[par], joints)
 
 
 def leg_length(joints, clip: Clip):
     """(2,) hip → knee → ankle length of each leg."""
-    import jax.numpy as jnp
-
     n = lambda a, b: jnp.sqrt(((joints[b] - joints[a]) ** 2).sum() + 1e-30)
     return jnp.stack([n(h, k) + n(k, a) for h, k, a, *_ in clip.legs])
 
@@ -117,8 +115,6 @@ def leg_length(joints, clip: Clip):
 def root_path(joints, clip: Clip):
     """(F, 3): the source hips' path scaled by the leg-length ratio, on the character's floor,
     starting at the character's root (`motion.retarget.transfer`'s)."""
-    import jax.numpy as jnp
-
     k = (leg_length(joints, clip) / clip.src_leg).mean()
     y = clip.floor + k * (clip.path[:, 1] - clip.floor_s)
     xz = joints[0, jnp.array([0, 2])] + k * (clip.path[:, [0, 2]] - clip.path[0, [0, 2]])
@@ -126,11 +122,6 @@ def root_path(joints, clip: Clip):
 
 
 def _solve_leg(args, rtol, atol, max_steps):
-    import jax.numpy as jnp
-    import optimistix as optx
-
-    from ..motion.ik import leg_residuals
-
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     y0 = jnp.zeros((4, 3), args["P"].dtype)
     sol = optx.least_squares(leg_residuals, solver, y0, args=args, max_steps=max_steps, throw=False,
@@ -141,11 +132,6 @@ def _solve_leg(args, rtol, atol, max_steps):
 def leg_problems(joints, clip: Clip):
     """(root (F, 3), the legs' IK problems: `motion.ik.leg_residuals`' args, batched over the two
     legs × F frames, left leg first) of the clip transferred onto `joints` (J, 3)."""
-    import jax
-    import jax.numpy as jnp
-
-    from ..motion.fk import forward_kinematics
-
     root = root_path(joints, clip)
     x, G = forward_kinematics(clip.parents, _offsets(joints, clip.parents), clip.rotations, root)
     F = x.shape[0]
@@ -167,9 +153,6 @@ def solve_legs(batch, clip: Clip, *, rtol: float = 1e-6, atol: float = 1e-8, max
                weights=IK_WEIGHTS):
     """(2F, 4, 3) rotation-vector increments of hip, knee, ankle and toe solving each leg problem
     (vmapped Levenberg–Marquardt, implicit adjoint)."""
-    import jax
-    import jax.numpy as jnp
-
     consts = dict(w=jnp.asarray(weights, batch["P"].dtype), h=clip.height)
     return jax.vmap(lambda a: _solve_leg({**a, **consts}, rtol, atol, max_steps))(batch)
 
@@ -177,8 +160,6 @@ def solve_legs(batch, clip: Clip, *, rtol: float = 1e-6, atol: float = 1e-8, max
 def retarget(joints, clip: Clip, **solve):
     """(local rotations (F, J, 3, 3), root (F, 3)) of the clip on a character whose bind-pose joints
     are `joints` (J, 3), the legs solved by IK onto their held goals (`solve_legs`' options)."""
-    import jax.numpy as jnp
-
     root, batch = leg_problems(joints, clip)
     F = root.shape[0]
     R = rotvec_matrix(solve_legs(batch, clip, **solve)).reshape(len(clip.legs), F, 4, 3, 3)
@@ -191,15 +172,11 @@ def retarget(joints, clip: Clip, **solve):
 
 def positions(joints, rotations, root, clip: Clip):
     """(F, J, 3) joint positions of a retargeted clip."""
-    from ..motion.fk import forward_kinematics
-
     return forward_kinematics(clip.parents, _offsets(joints, clip.parents), rotations, root)[0]
 
 
 def foot_sliding(joints, rotations, root, clip: Clip):
     """Mean horizontal ankle speed while held (weighted by the hold), in heights per second."""
-    import jax.numpy as jnp
-
     x = positions(joints, rotations, root, clip)
     ankles = x[:, jnp.array([lg[2] for lg in clip.legs])][..., jnp.array([0, 2])]  # (F, 2, 2)
     speed = jnp.sqrt(((ankles[1:] - ankles[:-1]) ** 2).sum(-1) + 1e-20) / clip.frame_time

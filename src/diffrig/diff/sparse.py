@@ -12,7 +12,12 @@ from __future__ import annotations
 import itertools
 from collections import OrderedDict
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+
+from ..skin.heat import factorise
 
 KEEP = 16  # factors kept for backward passes (a factor evicted before its backward is refactorised)
 _FACTORS: OrderedDict = OrderedDict()
@@ -24,22 +29,14 @@ class System:
     """A fixed sparse matrix L for `solver`; hashed by identity (it is static in traces)."""
 
     def __init__(self, laplacian):
-        import scipy.sparse as sp
-
         self.laplacian = sp.csc_matrix(laplacian)
         self.n = self.laplacian.shape[0]
 
     def matrix(self, diagonal):
-        import scipy.sparse as sp
-
         return (-self.laplacian + sp.diags(np.asarray(diagonal, np.float64))).tocsc()
 
 
 def _factor(system: System, diagonal):
-    import scipy.sparse as sp
-
-    from ..skin.heat import factorise
-
     A = system.matrix(diagonal)
     try:
         return factorise(A)
@@ -70,9 +67,6 @@ def solver(system: System):
     both arguments (custom VJP through the forward factor); jit-able and vmappable (sequential)."""
     if system in _SOLVES:
         return _SOLVES[system]
-    import jax
-    import jax.numpy as jnp
-
     def call_forward(diagonal, B):
         shapes = (jax.ShapeDtypeStruct(B.shape, B.dtype), jax.ShapeDtypeStruct((), jnp.int32))
         return jax.pure_callback(lambda d, b: _forward(system, d, b, B.dtype), shapes, diagonal, B,

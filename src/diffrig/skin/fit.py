@@ -26,9 +26,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
-from .metrics import pose_transforms
+from .bones import point_segment_distance, skin_bones
+from .heat import normalise, solid_faces
+from .laplacian import cotangent_laplacian, mass_matrix
+from .metrics import pose_transforms, random_rotations
 
 INFLUENCES = 4
 PRUNE = 1e-3  # fitted weights below this are dropped before normalising
@@ -57,16 +64,12 @@ def loss(theta, args):
     args: dict with vertices (n, 3), candidates (n, 4) joint indices, positions (J, 3), rotations
     (k, J, 3, 3), edges (m, 2), edge_rest2 (m,), edge_weight (m,), mass (n,), heat (n, J), lambdas (3,),
     parents (static tuple, closed over by the caller via functools.partial)."""
-    import jax
-
     return weight_loss(jax.nn.softmax(theta, axis=-1), args)
 
 
 def weight_loss(w, args):
     """`loss` of the candidates' weights w (n, 4) themselves (rows on the simplex), for solvers that
     keep the weights on the simplex (`diffrig.diff.fit`)."""
-    import jax.numpy as jnp
-
     v, cand = args["vertices"], args["candidates"]
     T = pose_transforms(args["parents"], args["positions"], args["rotations"], xp=jnp)  # (k, J, 3, 4)
     Tc = T[:, cand]  # (k, n, 4, 3, 4)
@@ -87,8 +90,6 @@ def weight_loss(w, args):
 
 def candidates(heat_w, vertices, bones_start, bones_end, bones_owner, k: int = INFLUENCES):
     """(n, k) candidate joints per vertex: its largest heat weights, then its nearest bones' owners."""
-    from .bones import point_segment_distance
-
     n, J = heat_w.shape
     d, _ = point_segment_distance(vertices, bones_start, bones_end)
     # each joint's distance = its nearest bone's; joints with heat weight come first, by weight
@@ -112,12 +113,6 @@ def repeated(cand) -> np.ndarray:
 
 def fit_args(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions, dtype=np.float32):
     """The arrays `loss` needs (float32, or `dtype`), the initial logits and the candidates."""
-    import jax.numpy as jnp
-
-    from .heat import solid_faces
-    from .laplacian import cotangent_laplacian, mass_matrix
-    from .metrics import random_rotations
-
     v = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     faces = faces[solid_faces(v, faces)]  # zero-area faces' cotangents would swamp the edge weights
@@ -152,10 +147,6 @@ def _solver(parents: tuple, max_steps: int):
     """A jitted L-BFGS solve of `loss` for one skeleton topology (cached)."""
     key = (parents, max_steps)
     if key not in _SOLVERS:
-        import equinox as eqx
-        import jax
-        import optimistix as optx
-
         def fn(theta, arrays):
             return loss(theta, {**arrays, "parents": parents})
 
@@ -175,11 +166,6 @@ def _solver(parents: tuple, max_steps: int):
 
 def fit_weights(vertices, faces, parents, positions, heat_w, bones=None, options: FitOptions | None = None):
     """Fitted weights (n, J) float32 (≤ 4 influences, rows sum to 1) and diagnostics."""
-    import jax
-
-    from .bones import skin_bones
-    from .heat import normalise
-
     opts = options or FitOptions()
     if bones is None:
         bones = skin_bones(parents, positions, vertices, faces)
@@ -200,10 +186,7 @@ def fit_weights(vertices, faces, parents, positions, heat_w, bones=None, options
 
 def _fit_newton(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions):
     """`fit_weights` by `diffrig.diff.fit`'s projected Newton solve (the objective's minimum)."""
-    import jax
-
-    from ..diff import fit as diff_fit
-    from .heat import normalise
+    from ..diff import fit as diff_fit  # here: diff.fit imports this module
 
     p = diff_fit.plan(vertices, faces, parents, positions, heat_w, bones, opts)
 
@@ -221,8 +204,6 @@ def _fit_newton(vertices, faces, parents, positions, heat_w, bones, opts: FitOpt
 
 def loss_grad_positions(theta, args):
     """d loss / d joint positions (J, 3) at logits theta: the fit is differentiable in the skeleton."""
-    import jax
-
     parents, arrays = _split(args)
 
     def f(pos):
