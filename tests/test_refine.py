@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffrig import refine, refine_solve
+from diffrig import least_squares, refine, refine_solve
 
 N_DIRECTIONS = 3
 EPS = 3e-3  # template units are standing heights (~1): a 0.3 % perturbation
@@ -318,7 +318,7 @@ def test_written_out_section_jacobians_are_forward_modes(small_problem):
 
 
 def test_levenberg_marquardt_matches_optimistix_own():
-    """`refine_solve.LevenbergMarquardt` (normal equations kept per accepted point) takes optimistix's own
+    """`least_squares.LevenbergMarquardt` (normal equations kept per accepted point) takes optimistix's own
     Levenberg–Marquardt path: the same minimum on a banana (Rosenbrock residuals, from a start on the
     far side of the valley, where the trust region rejects a trial), within float32 rounding of
     the same steps."""
@@ -338,7 +338,7 @@ def test_levenberg_marquardt_matches_optimistix_own():
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
     ref = jax.jit(lambda: solve(own))()
-    ours = jax.jit(lambda: solve(refine_solve.LevenbergMarquardt(1e-6, 1e-7)))()
+    ours = jax.jit(lambda: solve(least_squares.LevenbergMarquardt(1e-6, 1e-7)))()
     assert bool(ours[2])
     np.testing.assert_allclose(np.asarray(ours[0]), [1.0, 1.0, 1.0], atol=1e-4)
     np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref[0]), atol=1e-5)

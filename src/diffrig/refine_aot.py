@@ -3,7 +3,7 @@ compiled solve (jax.export) where AOT_ENV names a folder, for short-lived proces
 
 A fresh process (the CLI, its solver process) that finds a copy skips tracing optimistix's solver,
 and even importing optimistix (`refine_solve` is imported only to trace). The copies are keyed by the
-jax/jaxlib versions, the sources of `refine.py` and `refine_solve.py`, the solver libraries and the
+jax/jaxlib versions, the sources of `refine.py`, `refine_solve.py` and `least_squares.py`, the solver libraries and the
 argument shapes, and serve only the machine that made them (CPU custom calls such as LAPACK's are
 exported without their cross-version guarantees). Without the variable, or if anything fails, the
 solve takes its jitted path.
@@ -25,7 +25,7 @@ from . import refine
 
 AOT_ENV = "DIFFRIG_AOT_CACHE"
 _AOT: dict = {}
-_SOURCES = ("refine.py", "refine_solve.py")  # what the exported program is made from
+_SOURCES = ("refine.py", "refine_solve.py", "least_squares.py")  # what the exported program is made from
 
 
 def _aot_key(args, max_steps: int) -> str:

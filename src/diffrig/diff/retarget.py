@@ -27,6 +27,7 @@ import optimistix as optx
 from ..motion import retarget as rt
 from ..motion.contacts import hold_weights, intervals
 from ..motion.fk import forward_kinematics
+from ..least_squares import LevenbergMarquardt
 from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
 from ..motion.ik import leg_residuals
 from .pytrees import register_static_tail
@@ -122,7 +123,7 @@ def root_path(joints, clip: Clip):
 
 
 def _solve_leg(args, rtol, atol, max_steps):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    solver = LevenbergMarquardt(rtol=rtol, atol=atol)
     y0 = jnp.zeros((4, 3), args["P"].dtype)
     sol = optx.least_squares(leg_residuals, solver, y0, args=args, max_steps=max_steps, throw=False,
                              adjoint=optx.ImplicitAdjoint())
