@@ -18,13 +18,13 @@ ray-parity inside test, the bulk of its run time, which fails on open or multi-p
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from .geometry import SurfaceQueries, surface_queries
 from .mesh import edge_topology, sorted_rows, unique_rows
+from .threads import worker
 
 
 @dataclass(frozen=True)
@@ -156,19 +156,6 @@ def _with_far_field(near_grid: Grid, inside: np.ndarray, exact: np.ndarray) -> G
     depth = (-(ndi.distance_transform_edt(~inside) * near_grid.spacing)).astype(np.float32).ravel()
     depth[exact] = near_grid.depth.ravel()[exact]
     return Grid(near_grid.origin, near_grid.spacing, depth.reshape(inside.shape))
-
-
-_WORKER = None
-
-
-def worker():
-    """The stages' worker thread, for work that releases the GIL run beside the main thread's:
-    scipy's distance transforms (`depth_grid`, `refine.build_arrays`) and the refinement's solve
-    (`refine.start`). Its tasks never wait on each other."""
-    global _WORKER
-    if _WORKER is None:
-        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="diffrig-worker")
-    return _WORKER
 
 
 def dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:

@@ -22,9 +22,10 @@ import numpy as np
 
 from .diff import calibration
 from .diff.calibration import HEIGHT_OFFSETS, LEVEL_CENTRED, MIDLINE, ON_CHORD, SECTION_OFFSETS
-from .discretize import Discretization, worker
+from .discretize import Discretization
 from .geometry import surface_queries
 from .skeleton import Skeleton, reduce
+from .threads import worker
 
 if TYPE_CHECKING:  # annotations only
     import jax
