@@ -327,3 +327,20 @@ def test_a_hair_of_rotation_keeps_the_head_on_the_head():
     gap = np.linalg.norm(r.positions @ turn - base.positions, axis=1) / base.mesh.input_height
     for name in ("neck", "head", "head_end"):
         assert gap[base.skeleton.index(name)] < 0.03, (name, gap.round(3))
+
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured shortfall: under a head bigger than its neighbourhood of surface samples, the head "
+    "joint's cross-section slab holds none, its 'centre' is the samples' mean, and the centring "
+    "term pulls it down the chain, folding the spine into the chest; dropping that pull where the "
+    "slab is empty orders the torso but worsens the tuning characters where it acts (CesiumMan, "
+    "Big Buck Bunny, the zombie)"))
+@pytest.mark.parametrize("name", ["kaykit_mannequin_medium", "q_platformer_character"])
+def test_a_big_head_keeps_the_torso_in_order(name):
+    """Two validation cartoons whose heads are about half their height get hips, spine, chest and
+    neck up their bodies at least 2 % of the height apart, as every tuning character does (at 4.5 %
+    or more); both had their spine and chest at one height."""
+    r = diffrig.rig(str(shared_file(f"meshes/cartoon/{name}/{name}.obj")), skin=None)
+    y = np.array([r.joint(n)[1] for n in ("hips", "spine", "chest", "neck")])
+    assert np.all(np.diff(y) > 0.02 * r.mesh.input_height), np.round(np.diff(y) / r.mesh.input_height, 3)
