@@ -24,12 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..least_squares import LevenbergMarquardt
 from ..motion import retarget as rt
 from ..motion.contacts import hold_weights, intervals
 from ..motion.fk import forward_kinematics
-from ..least_squares import LevenbergMarquardt
-from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
 from ..motion.ik import leg_residuals
+from ..motion.ik import rotvec_matrix  # noqa: F401  (the legs' rotations; also this module's API)
 from .pytrees import register_static_tail
 
 SIDES = ("left_", "right_")
