@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -30,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import corpus  # noqa: E402
+from bench_rig import machine_info  # noqa: E402
 
 AUGMENTATIONS = ("roll +10", "pitch +10", "pitch -10", "hair 0.15", "remesh", "holes")
 WITHIN = 3.0  # % of the height: a copy's rig this near the original's counts as the same rig
@@ -133,9 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--meshes", nargs="+", help="only these characters")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
-    import subprocess
-
     t0 = time.perf_counter()
+    machine = machine_info()
     results = {}
     for c in corpus.characters():
         if not c.humanoid or (args.meshes and c.name not in args.meshes):
@@ -146,11 +144,8 @@ def main(argv=None) -> int:
         shown = ", ".join(f"{a} {x['max_pct']:.1f}" if "max_pct" in x else f"{a} refused"
                           for a, x in r.items() if isinstance(x, dict))
         print(f"[{c.name}] {shown or r.get('error')} ({time.perf_counter() - t:.0f} s)", flush=True)
-    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parent).stdout.strip()
-    meta = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                       f"Python {platform.python_version()}", "git": git,
-            "elapsed_s": time.perf_counter() - t0}
+    meta = {"machine": f"{machine['cpu']}, {machine['cores']} cores, Python {machine['python']}",
+            "git": machine["git"].get("commit"), "machine_info": machine, "elapsed_s": time.perf_counter() - t0}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "robust.json").write_text(json.dumps({"meta": meta, "summary": summary_rows(results),
