@@ -329,7 +329,6 @@ def test_a_hair_of_rotation_keeps_the_head_on_the_head():
         assert gap[base.skeleton.index(name)] < 0.03, (name, gap.round(3))
 
 
-
 @pytest.mark.xfail(strict=True, reason=(
     "measured shortfall: under a head bigger than its neighbourhood of surface samples, the head "
     "joint's cross-section slab holds none, its 'centre' is the samples' mean, and the centring "
