@@ -200,19 +200,19 @@ def test_arms_of_pieces_standing_apart_are_found():
 def test_level_arms_are_found_with_the_arms_raised_template(monkeypatch):
     """A robot holding its arms level, which the A-pose template passes over (its hands go into
     the shoulders): the T-posed template's second try puts the wrists well out along the arms."""
-    from diffrig import embed
+    from diffrig import pipeline
 
     path = shared_file("meshes/robot/q_mech_mike/q_mech_mike.obj")
     r = diffrig.rig(path, skin=None)
     _sides_ok(r)
-    monkeypatch.setattr(embed, "arms_raised", lambda sk: None)
+    monkeypatch.setattr(pipeline, "arms_raised", lambda sk: None)
     without = diffrig.rig(path, skin=None)
     for side in ("left", "right"):
         assert _reach(r, side, "wrist") > 1.2 * _reach(without, side, "wrist"), side
 
 
 def test_arms_raised_levels_the_arms_and_keeps_the_bones():
-    from diffrig.embed import arms_raised
+    from diffrig.skeleton import arms_raised
 
     sk = diffrig.humanoid()
     up = arms_raised(sk)
@@ -309,14 +309,11 @@ def test_pitch_reads_the_floor_and_the_body_axis():
         assert area > tilt.FLOOR_AREA
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured shortfall: the A* takes the neck's sphere for the head's tip when the arms' paths "
-    "share the upper chest's sphere with the head's path (Pinocchio's sharing penalty); letting "
-    "thick spheres be shared fixes this case but moves the chest on the tuning MakeHuman shapes"))
 def test_a_hair_of_rotation_keeps_the_head_on_the_head():
     """Turned by 0.15°, a MakeHuman shape packs its spheres a little differently; the arms' paths
     then share the upper chest's sphere with the head's path, which must not pull the head's tip
-    down to the neck (it did: the head 13 % of the height off, at the chin)."""
+    down to the neck (it did: the head 13 % of the height off, at the chin, until the head's tip
+    was moved past the neck)."""
     from diffrig.mesh import mesh_from_arrays, read_arrays
     from diffrig.motion.rotations import axis_rotation
 
@@ -327,6 +324,31 @@ def test_a_hair_of_rotation_keeps_the_head_on_the_head():
     gap = np.linalg.norm(r.positions @ turn - base.positions, axis=1) / base.mesh.input_height
     for name in ("neck", "head", "head_end"):
         assert gap[base.skeleton.index(name)] < 0.03, (name, gap.round(3))
+
+
+def test_a_witch_hat_does_not_take_the_head():
+    """A pointed hat with a wide brim put on a MakeHuman shape: its crown lies past the head and is
+    as thick, but no neck parts them, so the head's tip stays the head's (without that condition
+    the neck went 5.8 % of the height up into the hat)."""
+    import trimesh
+
+    from diffrig.mesh import mesh_from_arrays, read_arrays
+
+    v, f = read_arrays(str(shared_file("meshes/makehuman/mh_base/mh_base.obj")))
+    base = diffrig.rig(mesh_from_arrays(v, f, path="bare.obj"), skin=None)
+    height, top, head = np.ptp(v[:, 1]), v[:, 1].max(), base.joint("head")
+    radius = 0.5 * np.ptp(v[v[:, 1] > top - 0.05 * height, 0])
+    upright = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
+    parts = [trimesh.creation.cone(radius=1.2 * radius, height=0.3 * height, sections=32),
+             trimesh.creation.cylinder(radius=2.2 * radius, height=0.01 * height, sections=32)]
+    for part in parts:
+        part.apply_transform(upright)
+        part.apply_translation([head[0], top - 0.04 * height, head[2]])
+    hat = trimesh.util.concatenate(parts)
+    r = diffrig.rig(mesh_from_arrays(np.concatenate([v, hat.vertices]),
+                                     np.concatenate([f, hat.faces + len(v)]), path="hat.obj"), skin=None)
+    for name in ("neck", "head"):
+        assert np.linalg.norm(r.joint(name) - base.joint(name)) < 0.03 * height, name
 
 
 @pytest.mark.xfail(strict=True, reason=(

@@ -22,10 +22,10 @@ def _stretch(sk, x, chain) -> float:
     return length(x, along) / (scale * length(sk.positions, along))
 
 
-def test_the_torso_is_not_squeezed_into_the_hips():
-    """A MakeHuman shape turned by 0.15°, whose discrete embedding puts the chest low: without the
-    length floor the refinement shrinks hips → spine → chest to a point; with it the chain keeps
-    LENGTH_FLOOR of the template's length."""
+def test_the_torso_is_not_squeezed_into_the_hips(monkeypatch):
+    """A MakeHuman shape turned by 0.15°, whose A* embedding (as it comes, before the head's tip is
+    moved past the neck) puts the chest low: without the length floor the refinement shrinks
+    hips → spine → chest to a point; with it the chain keeps LENGTH_FLOOR of the template's length."""
     from diffrig.mesh import mesh_from_arrays, read_arrays
     from diffrig.motion.rotations import axis_rotation
 
@@ -33,6 +33,7 @@ def test_the_torso_is_not_squeezed_into_the_hips():
     m = mesh_from_arrays(v @ axis_rotation(0, np.radians(0.15)).T, f, path="turned.obj")
     sk = diffrig.humanoid()
     d = discretize.discretize(m.vertices, m.faces)
+    monkeypatch.setattr(embed, "_fat_leaves_to_tips", lambda prob, placed: placed)
     start = embed.embed(d, sk, m.vertices).positions
     torso = [sk.index(n) for n in ("hips", "spine", "chest")]
     out = {}

@@ -91,7 +91,7 @@ class _Problem:
         self.cands = []
         self.mid = float(np.average(c[:, 0], weights=r**3))  # the mirror plane: where the volume is
         dx = c[:, 0] - self.mid
-        central = np.abs(dx) <= CENTRE_BAND * height
+        central = self.central = np.abs(dx) <= CENTRE_BAND * height
         for k, j in enumerate(red.joints):
             if j in fat:
                 cand = np.arange(self.n) < 50
@@ -460,6 +460,7 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
                              "separate limbs); the template was fitted to the mesh's box instead",))
     placed, cost, expanded, prob = res
     red = prob.red
+    placed = _fat_leaves_to_tips(prob, placed)
     pos = np.zeros((len(sk), 3))
     pos[red.joints[0]] = disc.centers[placed[0]]
     for k in range(1, len(red.joints)):
@@ -472,6 +473,42 @@ def embed(disc: Discretization, sk: Skeleton, vertices: np.ndarray | None = None
     problem = humanoid_problem(prob, placed)
     return Embedding(spheres=tuple(placed), positions=pos, penalty=float(cost), expanded=expanded,
                      threshold=th, doubts=(problem,) if problem else ())
+
+
+LEAF_CONTINUES = 0.7  # a sphere continues a leaf's limb if it lies within ~45° of the limb's way
+LEAF_DETOUR = 1.15  # ... and the way to it from the torso through the leaf's sphere is this near the shortest
+LEAF_BULGE = 0.8  # ... and it is about as thick: the head past the neck, not the skull's top or a hat's
+LEAF_NECK = 0.5  # ... past a narrowing this thin (a neck) on the way there
+
+
+def _fat_leaves_to_tips(prob: "_Problem", placed: tuple[int, ...]) -> tuple[int, ...]:
+    """The embedding with each leaf that is restricted to large spheres (the head's tip) moved past
+    a narrowing: where the A* took a sphere below the neck (paths that share the upper chest's
+    sphere cost it less), the leaf goes to the thickest sphere beyond that continues its limb's way
+    (the chain's direction blended with the template's last bone) past a sphere less than half as
+    thick. The chain's joints (neck, head) are then placed along the path to it."""
+    d, sk, red = prob.d, prob.sk, prob.red
+    c, g = d.centers, d.dist[d.root_sphere]
+    fat, kids, mirror = set(sk.fat), sk.children, sk.mirror_of()
+    out = list(placed)
+    for k in range(1, len(red.joints)):
+        j = red.joints[k]
+        if j not in fat or kids[j]:
+            continue
+        way = _unit(_unit(c[out[k]] - c[out[red.parents[k]]])
+                    + _unit(sk.positions[j] - sk.positions[sk.parents[j]]))
+        s = out[k]
+        e = c - c[s]
+        beyond = d.dist[s] + g[s] <= LEAF_DETOUR * g + 1e-9  # s on (nearly) a shortest path to it
+        ahead = beyond & ((_unit(e) @ way) > LEAF_CONTINUES) & (d.radii >= LEAF_BULGE * d.radii[s])
+        if mirror[j] == j:
+            ahead &= prob.central  # a midline leaf stays on the midline: not an ear
+        if ahead.any():
+            t = int(np.flatnonzero(ahead)[np.argmax(d.radii[ahead])])
+            if d.radii[d.path(s, t)].min() < LEAF_NECK * min(d.radii[s], d.radii[t]):
+                s = t
+        out[k] = s
+    return tuple(out)
 
 
 FLIP_MARGIN = 3.0  # penalty ratio that settles up from down; on the tuning humanoids ≥ 26
@@ -495,30 +532,6 @@ def upside_down(disc: Discretization, sk: Skeleton, vertices, upright: Embedding
     if upright.penalty * FLIP_MARGIN < best:
         return False, None
     return None, None
-
-
-def arms_raised(sk: Skeleton) -> Skeleton | None:
-    """The template with each arm (the subtree of `left_shoulder` / `right_shoulder`) turned about
-    its shoulder until the shoulder → hand end line is level, pointing out along ±X: a T-pose, for
-    characters whose level arms the A-pose template does not find. None without those joints."""
-    from .motion.rotations import rotation_between  # a second try only: not on every rig's import
-
-    pos = np.array(sk.positions, np.float64)
-    kids = sk.children
-    for side in ("left", "right"):
-        names = (f"{side}_shoulder", f"{side}_hand_end")
-        if not all(n in sk.names for n in names):
-            return None
-        s, h = (sk.index(n) for n in names)
-        u = _unit(pos[h] - pos[s])
-        rot = rotation_between(u, np.array([np.sign(u[0]) or 1.0, 0.0, u[2]]))
-        todo, sub = list(kids[s]), []
-        while todo:
-            j = todo.pop()
-            sub.append(j)
-            todo.extend(kids[j])
-        pos[sub] = pos[s] + (pos[sub] - pos[s]) @ rot.T
-    return sk.with_positions(pos)
 
 
 def _uncross(pos: np.ndarray, side: np.ndarray, mirror, mid: float) -> np.ndarray:

@@ -24,7 +24,7 @@ from .humanoid_check import doubts as humanoid_doubts
 from .humanoid_check import refusal as humanoid_refusal
 from .mesh import Mesh, MeshError, load_mesh
 from .orientation import HEAD_DOUBT, orientation_rotation, settle_head, turned
-from .skeleton import LANDMARKS, Skeleton, humanoid, read_rignet
+from .skeleton import LANDMARKS, Skeleton, arms_raised, humanoid, read_rignet
 from .tilt import level
 
 RIG_FORMAT = "diffrig-rig/1"
@@ -212,7 +212,7 @@ def _quality(names, e, vertices) -> tuple:
 def _second_tries(m: Mesh, d, e, template: Skeleton):
     """Where the embedding found no arms or legs, two more tries, each kept if its embedding is
     better (`_quality`): limbs built of pieces that stand apart (a robot's segments) joined to the
-    body up to APART_GAP; then the template with its arms level (`embed.arms_raised`), for arms
+    body up to APART_GAP; then the template with its arms level (`skeleton.arms_raised`), for arms
     held out that the A-pose template passes over. Returns (discretization, embedding, the
     template embedded)."""
     best = (d, e, template, _quality(template.names, e, m.vertices))
@@ -223,7 +223,7 @@ def _second_tries(m: Mesh, d, e, template: Skeleton):
         e2 = embed_mod.embed(d2, template, m.vertices)
         q = _quality(template.names, e2, m.vertices)
         best = (d2, e2, template, q) if q > best[3] else best
-    posed = embed_mod.arms_raised(template)
+    posed = arms_raised(template)
     if posed is not None and not best[3][2]:
         e3 = embed_mod.embed(best[0], posed, m.vertices)
         q = _quality(template.names, e3, m.vertices)

@@ -181,6 +181,30 @@ def humanoid() -> Skeleton:
     return sk
 
 
+def arms_raised(sk: Skeleton) -> Skeleton | None:
+    """The template with each arm (the subtree of `left_shoulder` / `right_shoulder`) turned about
+    its shoulder until the shoulder → hand end line is level, pointing out along ±X: a T-pose, for
+    characters whose level arms the A-pose template does not find. None without those joints."""
+    from .motion.rotations import rotation_between  # a second try only: not on every rig's import
+
+    pos = np.array(sk.positions, np.float64)
+    kids = sk.children
+    for side in ("left", "right"):
+        names = (f"{side}_shoulder", f"{side}_hand_end")
+        if not all(n in sk.names for n in names):
+            return None
+        s, h = (sk.index(n) for n in names)
+        u = (pos[h] - pos[s]) / max(np.linalg.norm(pos[h] - pos[s]), 1e-12)
+        rot = rotation_between(u, np.array([np.sign(u[0]) or 1.0, 0.0, u[2]]))
+        todo, sub = list(kids[s]), []
+        while todo:
+            j = todo.pop()
+            sub.append(j)
+            todo.extend(kids[j])
+        pos[sub] = pos[s] + (pos[sub] - pos[s]) @ rot.T
+    return sk.with_positions(pos)
+
+
 LANDMARKS = ("hips", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
              "left_shoulder", "right_shoulder", "left_elbow", "right_elbow")
 
