@@ -8,6 +8,7 @@ shapes and compositions are one source). Benchmarks and tests read the split fro
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,3 +85,12 @@ def named(tuning_names, validation_names, need_rig: bool = False, data: Path = D
         assert all(by_name[n].split == split for n in names), (split, names)
         out.append([by_name[n] for n in names])
     return tuple(out)
+
+
+def named_or_none(tuning_names, validation_names, need_rig: bool = False, data: Path = DATA):
+    """`named`, or None after a one-line message on stderr naming the character not in `data`."""
+    try:
+        return named(tuning_names, validation_names, need_rig, data)
+    except KeyError as missing:
+        print(f"{missing.args[0]}: not in ../shared/data", file=sys.stderr)
+        return None

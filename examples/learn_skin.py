@@ -112,13 +112,10 @@ def main(argv=None) -> int:
 
     import corpus
 
-    try:
-        tuning, validation = corpus.named(TUNING, VALIDATION, need_rig=True)
-    except KeyError as missing:
-        print(f"{missing.args[0]}: not in ../shared/data", file=sys.stderr)
+    found = corpus.named_or_none(TUNING, VALIDATION, need_rig=True)
+    if found is None:
         return 2
-    tuning = [Character(c) for c in tuning]
-    validation = [Character(c) for c in validation]
+    tuning, validation = ([Character(c) for c in part] for part in found)
     theta = (jnp.zeros(len(PARTS)), jnp.zeros(()))
     start = theta
     print(f"set up in {time.perf_counter() - t0:.0f} s")

@@ -126,13 +126,10 @@ def main(argv=None) -> int:
 
     import corpus
 
-    try:
-        tuning, validation = corpus.named(TUNING, VALIDATION, need_rig=False)
-    except KeyError as missing:
-        print(f"{missing.args[0]}: not in ../shared/data", file=sys.stderr)
+    found = corpus.named_or_none(TUNING, VALIDATION, need_rig=False)
+    if found is None:
         return 2
-    tuning = [Character(c) for c in tuning]
-    validation = [Character(c) for c in validation]
+    tuning, validation = ([Character(c) for c in part] for part in found)
     p0 = tuning[0].params
     theta = (p0.template, jnp.log(jnp.stack([getattr(p0, k) for k in WEIGHTS])))
     print(f"set up {len(tuning)} tuning and {len(validation)} validation characters in "
