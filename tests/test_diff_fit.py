@@ -97,3 +97,17 @@ def test_vmap_and_jit(setup):
     one = np.stack([np.asarray(single(j, p)) for j in joints])
     np.testing.assert_allclose(batched, one, atol=2e-3)
     assert np.abs(one[0] - one[1]).max() > 1e-2
+
+
+def test_candidate_weights_prune_renormalise_and_sum_onto_joints():
+    """Two vertices' four candidates each, one joint repeated and one weight under PRUNE: the same
+    (n, J) rows, each summing to 1, from numpy and from JAX."""
+    import jax.numpy as jnp
+
+    w = np.array([[0.5, 0.4995, 0.0005, 0.0], [0.25, 0.25, 0.25, 0.25]])
+    cand = np.array([[2, 0, 1, 3], [1, 1, 0, 3]])
+    expected = np.array([[0.4995, 0.0, 0.5, 0.0], [0.25, 0.5, 0.0, 0.25]]) / np.array([[0.9995], [1.0]])
+    np.testing.assert_allclose(skin_fit.candidate_weights(w, cand, 4), expected, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(skin_fit.candidate_weights(jnp.asarray(w, jnp.float32),
+                                                                     jnp.asarray(cand), 4, jnp)),
+                               expected, rtol=1e-6)

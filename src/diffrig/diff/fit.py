@@ -314,12 +314,9 @@ def _zero_cotangent(a):
 
 
 def weights(w, p: FitPlan):
-    """(n, J) weights from the candidates' (n, 4): weights under PRUNE dropped, rows renormalised
-    and scattered to the joints (`skin.fit.fit_weights`'s output)."""
-    w = jnp.where(w < skin_fit.PRUNE, 0.0, w)
-    w = w / w.sum(axis=1, keepdims=True)
-    n, J = p.arrays["heat"].shape
-    return jnp.zeros((n, J), w.dtype).at[jnp.arange(n)[:, None], p.arrays["candidates"]].add(w)
+    """(n, J) weights from the candidates' (n, 4): `skin.fit.candidate_weights` in JAX, the
+    arithmetic of `skin.fit.fit_weights`'s output."""
+    return skin_fit.candidate_weights(w, p.arrays["candidates"], p.arrays["heat"].shape[1], jnp)
 
 
 def minimum(joints, heat, p: FitPlan, lambdas=None, *, start=None, max_steps: int = 50, rtol=None):

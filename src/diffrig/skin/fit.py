@@ -177,11 +177,18 @@ def fit_weights(vertices, faces, parents, positions, heat_w, bones=None, options
     parents_t, arrays = _split({**args, "parents": tuple(int(p) for p in parents)})
     theta, steps, l0, l1 = _solver(parents_t, opts.max_steps)(theta0, arrays)
     w = np.asarray(jax.nn.softmax(theta, axis=-1), np.float64)
-    w[w < PRUNE] = 0.0
-    W = np.zeros(np.shape(heat_w))
-    np.add.at(W, (np.repeat(np.arange(len(W)), cand.shape[1]), cand.ravel()), w.ravel())
+    W = candidate_weights(w, cand, np.shape(heat_w)[1])
     return normalise(W), {"loss_before": float(l0), "loss_after": float(l1), "steps": int(steps),
                           "poses": opts.poses}
+
+
+def candidate_weights(w, cand, n_joints: int, xp=np):
+    """(n, J) weights from the candidates' weights w (n, k) on the joints cand (n, k): those under
+    PRUNE dropped, rows renormalised, each summed onto its joint; numpy or jax.numpy (xp), the same
+    arithmetic (`fit_weights` returns it, `diffrig.diff.fit.weights` differentiates it)."""
+    w = xp.where(w < PRUNE, 0.0, w)
+    w = w / w.sum(axis=1, keepdims=True)
+    return (w[..., None] * (cand[..., None] == xp.arange(n_joints))).sum(axis=1)
 
 
 def _fit_newton(vertices, faces, parents, positions, heat_w, bones, opts: FitOptions):
