@@ -279,7 +279,7 @@ def start(disc: Discretization, sk: Skeleton, initial: np.ndarray, vertices: np.
           faces: np.ndarray, params: RefineParams | None = None, max_steps: int = 100,
           solver=None):
     """`refine` as a `concurrent.futures.Future` of its `Refinement`: the arrays are built in this
-    thread, the solve runs in the stages' worker thread (`discretize.worker`). Both JAX's solve and
+    thread, the solve runs in the stages' worker thread (`threads.worker`). Both JAX's solve and
     the solver process wait without the GIL, so the caller can do other numpy work meanwhile
     (`pipeline.rig` prepares bone heat)."""
     p0, data = build_arrays(disc, sk, initial, vertices, faces)
