@@ -333,3 +333,23 @@ def test_inside_mask_is_the_winding_number_at_every_grid_point(relative):
     every = surface_queries(v, f).inside(grid_points(np.arange(int(np.prod(shape))), origin, h, shape))
     assert got.sum() > 10000
     np.testing.assert_array_equal(got.ravel(), every)
+
+
+def test_a_neck_through_a_box_torso_joins_the_head():
+    """A box robot (12-triangle torso) whose neck rod pokes through the middle of the torso's top
+    face: the four test points of that face all lie beside the rod, so it was kept whole as
+    boundary and the depth fell to zero where the rod meets it (on a Kenney robot, that cut the
+    head's spheres off the graph)."""
+    torso = trimesh.creation.box([0.5, 0.5, 0.5])
+    neck = trimesh.creation.cylinder(radius=0.04, height=0.2, sections=12)
+    neck.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    neck.apply_translation([0, 0.3, 0])  # from 0.2 to 0.4: 0.05 into the torso
+    head = trimesh.creation.box([0.2, 0.2, 0.2])
+    head.apply_translation([0, 0.48, 0])
+    parts = trimesh.util.concatenate([torso, neck, head])
+    d = discretize(np.asarray(parts.vertices), np.asarray(parts.faces))
+    _check_graph(d)
+    top = parts.vertices[:, 1].max()
+    assert d.centers[:, 1].max() > top - 0.1  # the head's spheres are in the torso's graph
+    # where the rod passes the torso's top face, the depth is the rod's, not the face's
+    assert d.grid.depth_at(np.array([[0.0, 0.25, 0.0]]))[0] > 0.5 * 0.04

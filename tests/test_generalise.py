@@ -197,6 +197,24 @@ def test_arms_of_pieces_standing_apart_are_found():
     _sides_ok(r)
 
 
+def test_a_head_on_a_rod_through_a_box_torso_is_found():
+    """A Kenney robot of boxes whose neck rod pokes through the torso's big top face: the head's
+    part joins the sphere graph, so the head lies above the torso box and the neck near its top
+    (both had sat inside it at the hips, with the head's tip alone in the head)."""
+    import trimesh
+
+    m = diffrig.load_mesh(shared_file("meshes/multipart_rigid/kenney_platformer_character/"
+                                      "kenney_platformer_character.obj"))
+    tm = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    label = trimesh.graph.connected_component_labels(tm.face_adjacency, len(tm.faces))
+    boxes = [m.vertices[np.unique(m.faces[label == k])] for k in np.unique(label)]
+    torso = max(boxes, key=lambda p: np.prod(np.ptp(p, axis=0)))
+    r = diffrig.rig(m, skin=None)
+    neck, head = (m.from_input(_joint(r, n)[None])[0][1] for n in ("neck", "head"))
+    top = torso[:, 1].max()
+    assert head > top and neck > top - 0.1 * m.height, (neck, head, top)
+
+
 def test_level_arms_are_found_with_the_arms_raised_template(monkeypatch):
     """A robot holding its arms level, which the A-pose template passes over (its hands go into
     the shoulders): the T-posed template's second try puts the wrists well out along the arms."""

@@ -179,9 +179,19 @@ def grid_points(flat: np.ndarray, origin, h: float, shape) -> np.ndarray:
 
 
 SHELL_EDGE = 0.35  # × h: crossing faces are split until their edges are this short
-# barycentric test points: the centroid and three points towards the corners (where the four
-# halves' centroids lie, so a face and its midpoint subdivision are tested alike)
-SHELL_SAMPLES = np.array([[2, 2, 2], [4, 1, 1], [1, 4, 1], [1, 1, 4]], float) / 6.0
+SHELL_SPACING = 8.0  # × h: test points on a face at most this far apart, so that a part as wide as
+# a thin limb (a neck through a box torso's one big face) is seen
+
+
+def shell_samples(s: int) -> np.ndarray:
+    """Barycentric test points of a face: the centroids of its s² sub-triangles when each edge is
+    cut in s (for s = 2, the four halves' centroids, so a face and its midpoint subdivision are
+    tested alike)."""
+    i, j = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
+    up, down = i + j <= s - 1, i + j <= s - 2
+    a = np.concatenate([i[up] + 1 / 3, i[down] + 2 / 3]) / s
+    b = np.concatenate([j[up] + 1 / 3, j[down] + 2 / 3]) / s
+    return np.stack([1 - a - b, a, b], axis=1)
 
 
 def _outer_points(queries, points, normals, h: float) -> np.ndarray:
@@ -197,26 +207,40 @@ def _unit_normals(tri: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
+def _outer_share(queries, tri: np.ndarray, longest: np.ndarray, h: float) -> np.ndarray:
+    """Share of each face's test points (`shell_samples`, at most SHELL_SPACING × h apart) that have
+    the outside on one side (`_outer_points`)."""
+    cuts = np.maximum(2, np.ceil(longest / (SHELL_SPACING * h))).astype(int)
+    share = np.zeros(len(tri))
+    normals = _unit_normals(tri)
+    for s in np.unique(cuts):
+        rows = np.flatnonzero(cuts == s)
+        w = shell_samples(int(s))
+        pts = np.einsum("sk,mkd->msd", w, tri[rows]).reshape(-1, 3)
+        outer = _outer_points(queries, pts, np.repeat(normals[rows], len(w), axis=0), h)
+        share[rows] = outer.reshape(len(rows), len(w)).mean(1)
+    return share
+
+
 def outer_shell(v: np.ndarray, f: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """The boundary of a multi-part mesh's solid: its faces (or pieces of them) with the outside on
     one side, as (vertices, faces).
 
-    A part pushed into another (a leg inside its trouser, eyes in the head, a hand in a glove) has
-    faces with the inside on both sides; distances measured to them would cut the solid into
-    pieces that the sphere graph cannot join. Each face is tested at four points (`_outer_points`);
-    a face whose points disagree crosses another part and is split in four until its edges are
-    shorter than SHELL_EDGE × h, so the shell is much the same for any tessellation of the surface."""
+    A part pushed into another (a leg inside its trouser, eyes in the head, a hand in a glove, a
+    neck through a box torso) has faces with the inside on both sides; distances measured to them
+    would cut the solid into pieces that the sphere graph cannot join. Each face is tested at points
+    at most SHELL_SPACING × h apart (`_outer_share`); a face whose points disagree crosses another
+    part and is split in four until its edges are shorter than SHELL_EDGE × h, so the shell is much
+    the same for any tessellation of the surface."""
     queries = surface_queries(v, f)
     tri = v[f]
     kept = []
     for level in range(8):
-        pts = np.einsum("sk,mkd->msd", SHELL_SAMPLES, tri)  # (m, 4 samples, 3)
-        normals = np.repeat(_unit_normals(tri), 4, axis=0)
-        votes = _outer_points(queries, pts.reshape(-1, 3), normals, h).reshape(-1, 4).sum(1)
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1)
+        share = _outer_share(queries, tri, longest, h)
         small = (longest <= SHELL_EDGE * h) | (level == 7)
-        kept.append(tri[(votes == 4) | (small & (votes >= 2))])
-        tri = tri[(votes > 0) & (votes < 4) & ~small]
+        kept.append(tri[(share == 1) | (small & (share >= 0.5))])
+        tri = tri[(share > 0) & (share < 1) & ~small]
         if not len(tri):
             break
         a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
