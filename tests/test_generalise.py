@@ -177,6 +177,22 @@ def test_augmented_character_rigs_like_the_original(augment):
     _sides_ok(r)
 
 
+@pytest.mark.parametrize("relative", ["meshes/makehuman/mh_female_young/mh_female_young.obj",
+                                      "meshes/cartoon/m2m_big_buck_bunny/m2m_big_buck_bunny.obj"])
+def test_holes_leave_the_calibrated_joints_in_place(relative):
+    """2 % of the faces punched out: the calibrated joints stay within 3 % of the height of the
+    original's (the plane sections the calibration centres joints in fell apart at the holes: the
+    hips moved 4.7 % of the height, the bunny's neck 9.7 %, with the same embedding)."""
+    from diffrig.mesh import mesh_from_arrays, read_arrays
+
+    v, f = read_arrays(str(shared_file(relative)))
+    base = diffrig.rig(mesh_from_arrays(v, f, path="base.obj"), skin=None)
+    keep = np.random.default_rng(0).random(len(f)) > 0.02
+    r = diffrig.rig(mesh_from_arrays(v, f[keep], path="holes.obj"), skin=None)
+    gap = np.linalg.norm(r.positions - base.positions, axis=1) / base.mesh.input_height
+    assert gap.max() < 0.03, dict(zip(r.skeleton.names, gap.round(3)))
+
+
 def _reach(r, side, joint="hand_end"):
     """A joint's sideways distance from the chest, as a fraction of the mesh's width."""
     m = r.mesh

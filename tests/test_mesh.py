@@ -488,6 +488,27 @@ def test_enclosing_section_picks_the_loop_around_the_point():
     assert enclosing_section(v, f, [0.3, 0.0, 0.0], [0.0, 1.0, 0.0]) is None  # between the tubes
 
 
+def test_a_section_through_holes_is_one_loop_around_the_limb():
+    """A tube with two faces missing where the plane cuts it: the section is still one loop around
+    the axis, centred on it (without the bridges it fell into two open pieces, one of which wound
+    more than half-way round with its centroid 0.2 of the radius off the axis); a half-tube's
+    opening, wider than a hole, stays open."""
+    from diffrig.geometry import plane_sections
+
+    v, f = _tube(0.3, [0.0, 0.0, 0.0])
+    c = v[f].mean(1)
+    angle = np.arctan2(c[:, 2], c[:, 0])
+    cut = np.abs(c[:, 1]) < 0.6  # the side faces
+    holes = cut & ((np.abs(angle - 0.3) < 0.07) | (np.abs(angle + 2.0) < 0.07))
+    assert holes.sum() >= 4
+    (loop,) = plane_sections(v, f[~holes], [0.05, 0.1, 0.02], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(loop.centroid, [0.0, 0.1, 0.0], atol=1e-9)
+    assert abs(loop.winding) == pytest.approx(1.0, abs=1e-6)
+    half = f[~(cut & (angle > 0))]
+    (arc,) = plane_sections(v, half, [0.0, 0.1, 0.0], [0.0, 1.0, 0.0])
+    assert arc.perimeter == pytest.approx(0.5 * loop.perimeter, rel=0.05)  # not closed across
+
+
 @pytest.mark.parametrize("relative", ["meshes/open/human_half_male.obj", "meshes/cesium/CesiumMan.obj"])
 def test_inside_is_the_accurate_winding_number(relative):
     """SurfaceQueries.inside (a quick winding number, redone at full accuracy near 1/2) agrees with

@@ -139,6 +139,7 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
     seg[backwards] = seg[backwards][:, ::-1]
     _, ends = np.unique(a * np.int64(len(v)) + b, return_inverse=True)
     ends = ends.reshape(-1, 2)  # each segment's two crossed edges, numbered
+    edges, seg, ends = _bridge_gaps(edges, seg, ends, backwards)
     k = int(ends.max()) + 1
     by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
     indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
@@ -147,6 +148,44 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
     u0 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u0 /= np.linalg.norm(u0)
     return edges, seg, label[ends[:, 0]], np.stack([u0, np.cross(n, u0)], 1)
+
+
+GAP_SEGMENTS = 3.0  # a loop's ends this near (× the cut's median segment) are one hole apart
+
+
+def _bridge_gaps(edges, seg, ends, backwards):
+    """The cut's segments with a segment added across each small hole: where the plane passes a
+    missing face, a loop stops at a boundary edge and goes on at another nearby. Each loop's end
+    (a crossed edge that a segment enters and none leaves) is joined to a loop's start (one that a
+    segment leaves and none enters) within GAP_SEGMENTS median segment lengths, nearest pairs
+    first, so that a section of a holed surface still winds around its limb."""
+    start = np.where(backwards, ends[:, 1], ends[:, 0])  # the crossed edge each segment leaves
+    stop = np.where(backwards, ends[:, 0], ends[:, 1])
+    k = int(ends.max()) + 1
+    heads = np.setdiff1d(stop, start)  # loops end here (an edge of a hole)
+    tails = np.setdiff1d(start, stop)  # and start here
+    if not len(heads) or not len(tails):
+        return edges, seg, ends
+    point = np.zeros((k, 3))
+    point[stop] = seg[:, 1]
+    point[start] = seg[:, 0]
+    corners = np.zeros((k, 2), np.int64)
+    corners[ends[:, 0]], corners[ends[:, 1]] = edges[:, 0], edges[:, 1]
+    gap = np.linalg.norm(point[heads][:, None] - point[tails][None], axis=2)
+    limit = GAP_SEGMENTS * np.median(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1))
+    used_h, used_t, added = set(), set(), []
+    for i, j in zip(*np.unravel_index(np.argsort(gap, axis=None), gap.shape)):
+        if gap[i, j] > limit:
+            break
+        if i not in used_h and j not in used_t:
+            used_h.add(i), used_t.add(j)
+            added.append((heads[i], tails[j]))
+    if not added:
+        return edges, seg, ends
+    h, t = np.array(added).T
+    return (np.concatenate([edges, np.stack([corners[h], corners[t]], 1)]),
+            np.concatenate([seg, np.stack([point[h], point[t]], 1)]),
+            np.concatenate([ends, np.stack([h, t], 1)]))
 
 
 def winding(seg: np.ndarray, point, basis: np.ndarray) -> float:
