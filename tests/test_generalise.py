@@ -231,6 +231,17 @@ def test_a_head_on_a_rod_through_a_box_torso_is_found():
     assert head > top and neck > top - 0.1 * m.height, (neck, head, top)
 
 
+def test_thick_legs_under_a_narrow_pelvis_are_legs():
+    """A robot whose hips sit in a narrow pelvis between legs thicker than it: its legs are still
+    thinner than its torso, so no doubt says a foot ends no leg (judged against the hips' sphere,
+    they were 1.1 × as thick and the rig carried that false doubt)."""
+    r = diffrig.rig(shared_file("meshes/robot/godot_platformer_robot/godot_platformer_robot.obj"),
+                    skin=None)
+    assert not [d for d in r.diagnostics["doubts"] if "ends no leg" in d], r.diagnostics["doubts"]
+    assert _joint(r, "hips")[1] > _joint(r, "left_knee")[1] > _joint(r, "left_ankle")[1]
+    _sides_ok(r)
+
+
 def test_level_arms_are_found_with_the_arms_raised_template(monkeypatch):
     """A robot holding its arms level, which the A-pose template passes over (its hands go into
     the shoulders): the T-posed template's second try puts the wrists well out along the arms."""

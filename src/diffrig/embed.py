@@ -14,7 +14,7 @@ Changes against Pinocchio:
 - the mirror plane is where the spheres' volume is; leaves keep to their side of it and the
   midline joints (hips, chest, head) near it, so ears, a hat's brim or a shoulder pad do not draw
   them aside;
-- shapes without two separate, thin legs are refused as not humanoid (`humanoid_problem`).
+- shapes without two separate, thin legs are reported as doubtful humanoids (`humanoid_problem`).
 
 All parent-only penalties of a joint are computed once, for every candidate under every sphere its
 parent may take, in one block vectorised over both (a few hundred spheres: tens of thousands of
@@ -48,7 +48,7 @@ MAX_EXPANSIONS = 4_000  # A* states per threshold; the shared humanoids need at 
 HEIGHT_BAND = 0.35  # a leaf's sphere lies within this fraction of the height of the template's leaf
 CENTRE_BAND = 0.08  # a joint of the midline (hips, chest, head) lies within this fraction of the
 # height of the torso's mirror plane, where any candidate does; tuning humanoids' ≤ 0.032 off it
-LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the root sphere
+LIMB_RADIUS_RATIO = 0.9  # a limb's outer half is at most this thick relative to the torso's sphere
 TEMPLATE_HEIGHT_FRACTION = 0.6  # template size relative to the mesh, as Pinocchio's 0.5 × 0.7 scaling
 BLOCK_PATHS = 32768  # parent-candidate paths per `pair_block` call when a joint's block is computed
 KEEP_PATH_NODES = 4_000_000  # a block keeps its paths' sphere indices up to this many (int32)
@@ -582,12 +582,13 @@ def humanoid_problem(prob: "_Problem", placed) -> str | None:
     """Why an embedding is not a plausible limbed figure, or None.
 
     A box or a blob admits a cheap embedding too; what it lacks are legs. Each foot must end a leg
-    thinner than the root's sphere (median sphere radius along the outer half of its path ≤
-    LIMB_RADIUS_RATIO × the root's radius), and the feet must be on separate legs, joined only
-    through the body (graph distance ≥ 1.5 × straight distance).
+    thinner than the body (median sphere radius along the outer half of its path ≤
+    LIMB_RADIUS_RATIO × the torso's sphere, the largest), and the feet must be on separate legs,
+    joined only through the body (graph distance ≥ 1.5 × straight distance). The torso's sphere,
+    not the hips': a robot's hips may sit in a narrow pelvis between thick legs.
     """
     d, red, sk = prob.d, prob.red, prob.sk
-    r_root = d.radii[placed[0]]
+    r_root = d.radii[d.root_sphere]
     for k in sorted(prob.feet):
         j = red.joints[k]
         path = prob.path(placed[red.parents[k]], placed[k])

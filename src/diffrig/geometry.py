@@ -112,7 +112,7 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
 
     Each crossed triangle gives one segment, oriented by the triangle's normal (so that the loops of a
     closed, outward-facing surface all turn the same way); segments sharing a crossed edge belong to
-    the same loop."""
+    the same loop, and small holes are bridged (`_bridge_gaps`)."""
     import scipy.sparse as sp  # here, not at the top, as libigl (see SurfaceQueries)
     from scipy.sparse.csgraph import connected_components
 
