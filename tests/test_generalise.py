@@ -178,11 +178,14 @@ def test_augmented_character_rigs_like_the_original(augment):
 
 
 @pytest.mark.parametrize("relative", ["meshes/makehuman/mh_female_young/mh_female_young.obj",
-                                      "meshes/cartoon/m2m_big_buck_bunny/m2m_big_buck_bunny.obj"])
+                                      "meshes/cartoon/m2m_big_buck_bunny/m2m_big_buck_bunny.obj",
+                                      "meshes/scan/armadillo.obj"])
 def test_holes_leave_the_calibrated_joints_in_place(relative):
     """2 % of the faces punched out: the calibrated joints stay within 3 % of the height of the
     original's (the plane sections the calibration centres joints in fell apart at the holes: the
-    hips moved 4.7 % of the height, the bunny's neck 9.7 %, with the same embedding)."""
+    hips moved 4.7 % of the height, the bunny's neck 9.7 %, with the same embedding; on the
+    scanned Armadillo, a section left open by a hole turned 0.76 of the way round its neck and
+    took it 15 % of the height aside)."""
     from diffrig.mesh import mesh_from_arrays, read_arrays
 
     v, f = read_arrays(str(shared_file(relative)))

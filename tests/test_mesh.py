@@ -492,8 +492,8 @@ def test_a_section_through_holes_is_one_loop_around_the_limb():
     """A tube with two faces missing where the plane cuts it: the section is still one loop around
     the axis, centred on it (without the bridges it fell into two open pieces, one of which wound
     more than half-way round with its centroid 0.2 of the radius off the axis); a half-tube's
-    opening, wider than a hole, stays open."""
-    from diffrig.geometry import plane_sections
+    opening, wider than a hole, stays open, and an open loop encloses nothing."""
+    from diffrig.geometry import enclosing_section, plane_sections
 
     v, f = _tube(0.3, [0.0, 0.0, 0.0])
     c = v[f].mean(1)
@@ -507,6 +507,10 @@ def test_a_section_through_holes_is_one_loop_around_the_limb():
     half = f[~(cut & (angle > 0))]
     (arc,) = plane_sections(v, half, [0.0, 0.1, 0.0], [0.0, 1.0, 0.0])
     assert arc.perimeter == pytest.approx(0.5 * loop.perimeter, rel=0.05)  # not closed across
+    # and an open arc goes around no point, though it turns more than half-way round this one
+    (near,) = plane_sections(v, half, [0.0, 0.1, -0.1], [0.0, 1.0, 0.0])
+    assert 0.5 < abs(near.winding) < 0.9
+    assert enclosing_section(v, half, [0.0, 0.1, -0.1], [0.0, 1.0, 0.0]) is None
 
 
 @pytest.mark.parametrize("relative", ["meshes/open/human_half_male.obj", "meshes/cesium/CesiumMan.obj"])

@@ -194,6 +194,16 @@ def winding(seg: np.ndarray, point, basis: np.ndarray) -> float:
     return float(np.arctan2(q0[:, 0] * q1[:, 1] - q0[:, 1] * q1[:, 0], (q0 * q1).sum(1)).sum() / (2 * np.pi))
 
 
+LOOP_CLOSED = 0.1  # a loop winds around a point if its winding number is this near ±1, ±2, …
+
+
+def winds_around(w: float) -> bool:
+    """Whether a section loop of winding number w goes around its point: a closed loop's winding
+    is a whole number; a loop left open (by a hole too wide to bridge, or an open surface) has a
+    fraction of a turn, which says nothing about where the point is."""
+    return round(abs(w)) >= 1 and abs(abs(w) - round(abs(w))) < LOOP_CLOSED
+
+
 def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> list[Section]:
     """The loops in which the plane through `point` with `normal` cuts the mesh (`plane_cut`), with
     their winding numbers about `point`: ±1 for a loop around the point, 0 for one beside it."""
@@ -218,5 +228,5 @@ def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> li
 def enclosing_section(vertices, faces, point, normal) -> Section | None:
     """The shortest loop of the plane section (`plane_sections`) that winds around `point`, e.g. the
     limb's outline around a joint; None if no loop does (a point outside, or an open surface)."""
-    around = [sec for sec in plane_sections(vertices, faces, point, normal) if abs(sec.winding) > 0.5]
+    around = [sec for sec in plane_sections(vertices, faces, point, normal) if winds_around(sec.winding)]
     return min(around, key=lambda sec: sec.perimeter) if around else None

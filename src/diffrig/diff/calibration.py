@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry import plane_cut, surface_queries, winding
+from ..geometry import plane_cut, surface_queries, winding, winds_around
 
 # Where rig makers put limb joints, learned on mh_base ONLY (the dev mesh; the other MakeHuman shapes
 # and CesiumMan are held out). Knees, elbows and ankles: the ground-truth joint relative to the
@@ -162,7 +162,7 @@ def enclosing_edges(vertices, faces, point, normal):
         length = np.linalg.norm(p[:, 1] - p[:, 0], axis=1).sum()
         if length <= 0.0 or length >= best_len:
             continue
-        if abs(winding(p, point, basis)) > 0.5:
+        if winds_around(winding(p, point, basis)):
             best, best_len = edges[label == loop], length
     return None if best is None else np.asarray(vertices, np.float64)[best]
 
