@@ -588,12 +588,12 @@ def humanoid_problem(prob: "_Problem", placed) -> str | None:
     not the hips': a robot's hips may sit in a narrow pelvis between thick legs.
     """
     d, red, sk = prob.d, prob.red, prob.sk
-    r_root = d.radii[d.root_sphere]
+    r_body = d.radii[d.root_sphere]
     for k in sorted(prob.feet):
         j = red.joints[k]
         path = prob.path(placed[red.parents[k]], placed[k])
         outer = path[len(path) // 2:]
-        if len(outer) and np.median(d.radii[outer]) > LIMB_RADIUS_RATIO * r_root:
+        if len(outer) and np.median(d.radii[outer]) > LIMB_RADIUS_RATIO * r_body:
             return f"'{sk.names[j]}' ends no leg (the path is as thick as the body)"
     for k, m in prob.red_mirror.items():
         if m > k and k in prob.feet:

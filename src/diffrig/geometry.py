@@ -139,8 +139,8 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
     seg[backwards] = seg[backwards][:, ::-1]
     _, ends = np.unique(a * np.int64(len(v)) + b, return_inverse=True)
     ends = ends.reshape(-1, 2)  # each segment's two crossed edges, numbered
-    edges, seg, ends = _bridge_gaps(edges, seg, ends, backwards)
     k = int(ends.max()) + 1
+    edges, seg, ends = _bridge_gaps(edges, seg, ends, backwards, k)
     by_first = np.argsort(ends[:, 0], kind="stable")  # the graph in CSR form, built directly
     indptr = np.concatenate([[0], np.cumsum(np.bincount(ends[:, 0], minlength=k))])
     graph = sp.csr_matrix((np.ones(len(ends)), ends[by_first, 1], indptr), shape=(k, k))
@@ -153,15 +153,15 @@ def plane_cut(vertices: np.ndarray, faces: np.ndarray, point, normal):
 GAP_SEGMENTS = 3.0  # a loop's ends this near (× the cut's median segment) are one hole apart
 
 
-def _bridge_gaps(edges, seg, ends, backwards):
+def _bridge_gaps(edges, seg, ends, backwards, k: int):
     """The cut's segments with a segment added across each small hole: where the plane passes a
     missing face, a loop stops at a boundary edge and goes on at another nearby. Each loop's end
     (a crossed edge that a segment enters and none leaves) is joined to a loop's start (one that a
     segment leaves and none enters) within GAP_SEGMENTS median segment lengths, nearest pairs
-    first, so that a section of a holed surface still winds around its limb."""
+    first, so that a section of a holed surface still winds around its limb (k: how many crossed
+    edges are numbered in `ends`)."""
     start = np.where(backwards, ends[:, 1], ends[:, 0])  # the crossed edge each segment leaves
     stop = np.where(backwards, ends[:, 0], ends[:, 1])
-    k = int(ends.max()) + 1
     heads = np.setdiff1d(stop, start)  # loops end here (an edge of a hole)
     tails = np.setdiff1d(start, stop)  # and start here
     if not len(heads) or not len(tails):
@@ -178,7 +178,8 @@ def _bridge_gaps(edges, seg, ends, backwards):
         if gap[i, j] > limit:
             break
         if i not in used_h and j not in used_t:
-            used_h.add(i), used_t.add(j)
+            used_h.add(i)
+            used_t.add(j)
             added.append((heads[i], tails[j]))
     if not added:
         return edges, seg, ends
@@ -201,7 +202,8 @@ def winds_around(w: float) -> bool:
     """Whether a section loop of winding number w goes around its point: a closed loop's winding
     is a whole number; a loop left open (by a hole too wide to bridge, or an open surface) has a
     fraction of a turn, which says nothing about where the point is."""
-    return round(abs(w)) >= 1 and abs(abs(w) - round(abs(w))) < LOOP_CLOSED
+    turns = round(abs(w))
+    return turns >= 1 and abs(abs(w) - turns) < LOOP_CLOSED
 
 
 def plane_sections(vertices: np.ndarray, faces: np.ndarray, point, normal) -> list[Section]:
